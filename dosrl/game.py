@@ -1,0 +1,291 @@
+"""The truncated separated game G^N (Section 4, eqs. obja_2, hold2, prob_Q) as tensors.
+
+States are holding times ``s = tau_{k-1}`` in ``0..N-1``; the tail ``tau >= N-1`` is
+aggregated in ``N-1``. The controller (rows, minimiser) picks action ``i`` and the attacker
+(columns, maximiser) action ``j``; the packet arrives with probability ``success[i, j]``.
+Then ``tau_k = 0`` on arrival and ``min(s + 1, N - 1)`` otherwise (erratum 1: the paper's
+``max`` is a ``min``), and the stage cost, evaluated at ``tau_k`` (after the step's
+transmission), is
+
+    cost_controller[i] - cost_attacker[j] + tr(M f^{tau_k}(Pbar)).
+
+The paper's game is the 2x2 case ``success = [[0, 0], [lam, lam_a]]``,
+``cost_controller = [0, c_s]``, ``cost_attacker = [0, c_a]``; multi-level attacks (footnote 1)
+and several transmission powers are larger matrices through the same code. At ``N - 1`` both
+players are forced to their last action (the paper's ``(1, 1)``, eq. prob_Q) unless
+``force_last`` is off.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .errors import ConfigError
+from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
+
+__all__ = ["SchedulingGame", "make_game", "game_from_config", "OBJECTIVES"]
+
+OBJECTIVES = ("average", "discounted", "finite")
+
+
+@dataclass(frozen=True)
+class SchedulingGame:
+    """A validated truncated game. Arrays are float64 numpy; :meth:`tensors` gives torch."""
+
+    N: int
+    success: np.ndarray  # [m, n] arrival probability for (controller action, attacker action)
+    cost_controller: np.ndarray  # [m]
+    cost_attacker: np.ndarray  # [n]
+    state_cost: np.ndarray  # [N] tr(M f^tau(Pbar)), tau = 0..N-1
+    force_last: bool = True
+    objective: str = "average"
+    eta: float = 1.0 - 1e-8
+    horizon: int | None = None
+    bounded: bool = True
+    condition20: float = float("nan")  # 1 - 1/rho(A)^2
+    guaranteed_success: float = float("nan")  # max_x min_j sum_i x_i success[i, j]
+    system: LinearSystem | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_controller(self) -> int:
+        return self.success.shape[0]
+
+    @property
+    def n_attacker(self) -> int:
+        return self.success.shape[1]
+
+    @property
+    def forced(self) -> tuple[int, int] | None:
+        """Actions both players are forced to at state ``N - 1`` (eq. prob_Q), or None."""
+        return (self.n_controller - 1, self.n_attacker - 1) if self.force_last else None
+
+    @property
+    def next_state(self) -> np.ndarray:
+        """State after a failed step: ``min(s + 1, N - 1)`` (eq. hold2, corrected)."""
+        return np.minimum(np.arange(self.N) + 1, self.N - 1)
+
+    @property
+    def action_cost(self) -> np.ndarray:
+        """``[m, n]``: ``cost_controller[i] - cost_attacker[j]``."""
+        return self.cost_controller[:, None] - self.cost_attacker[None, :]
+
+    def stage_cost(self, state_cost: np.ndarray | None = None) -> np.ndarray:
+        """Expected stage cost ``r[s, i, j]`` (shape ``[N, m, n]``)."""
+        c = self.state_cost if state_cost is None else state_cost
+        p = self.success[None]
+        c_next = c[self.next_state][:, None, None]
+        return self.action_cost[None] + p * c[0] + (1.0 - p) * c_next
+
+    def signature(self) -> dict:
+        """What a policy must match to be played in this game (checked when loading)."""
+        return {"N": self.N, "n_controller": self.n_controller, "n_attacker": self.n_attacker}
+
+    def finite_state_cost(self, K: int) -> np.ndarray:
+        """Time-varying state costs ``C[k, tau] = tr(M_k f^tau(P^s))`` for ``k < K`` (Theorem 1).
+
+        ``M_k = A'S_{k+1}A + W - S_k`` from the backward Riccati recursion (eq. siter) and the
+        controller's covariance after holding time ``tau`` at step ``k`` is
+        ``f^tau(P^s_{k+1-tau})``, with ``P^s_0 = system.P0`` the covariance of the estimate the
+        controller holds at the start and ``P^s_j`` the sensor's transient Kalman posterior.
+        Without ``P0`` the filter is in steady state (``P^s = Pbar``).
+        """
+        sys_ = self.system
+        if sys_ is None:
+            raise ConfigError("a finite-horizon game needs the system it was built from")
+        _, _, M = finite_horizon_riccati(sys_, K)
+        N, n = self.N, sys_.n_x
+        A, Q = sys_.A, sys_.Q
+        Apow = np.empty((N, n, n))
+        G = np.empty((N, n, n))  # sum_{i < tau} A^i Q A'^i
+        Apow[0], G[0] = np.eye(n), np.zeros((n, n))
+        for t in range(1, N):
+            Apow[t] = A @ Apow[t - 1]
+            G[t] = A @ G[t - 1] @ A.T + Q
+        if sys_.P0 is None:
+            F = np.einsum("tab,bc,tdc->tad", Apow, sys_.Pbar, Apow) + G  # f^tau(Pbar)
+            C = np.einsum("kab,tba->kt", M, F)
+        else:
+            Ps = kalman_posterior_sequence(sys_, sys_.P0, K + 1)
+            k = np.arange(K)[:, None]
+            t = np.arange(N)[None, :]
+            X = Ps[np.clip(k + 1 - t, 0, None)]  # [K, N, n, n]
+            H = np.einsum("tba,kbc,tcd->ktad", Apow, M, Apow)
+            C = np.einsum("ktad,ktda->kt", H, X) + np.einsum("kab,tba->kt", M, G)
+        if not np.all(np.isfinite(C)):
+            raise ConfigError(f"game.N = {N} is too large: the finite-horizon cost table overflows float64")
+        return C
+
+    def tensors(self, device="cpu", dtype=torch.float64) -> dict[str, torch.Tensor]:
+        to = dict(device=device, dtype=dtype)
+        return {
+            "success": torch.as_tensor(self.success, **to),
+            "action_cost": torch.as_tensor(self.action_cost, **to),
+            "state_cost": torch.as_tensor(self.state_cost, **to),
+            "stage_cost": torch.as_tensor(self.stage_cost(), **to),
+            "next_state": torch.as_tensor(self.next_state, device=device),
+        }
+
+
+def _vector(name, value, length=None) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a list of numbers, got {value!r}") from None
+    if length is not None and arr.size != length:
+        raise ConfigError(f"{name} must have {length} entries (one per action), got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite numbers")
+    if np.any(arr < 0):
+        raise ConfigError(f"{name} must be non-negative (allowed: >= 0), got {arr.tolist()}")
+    return arr
+
+
+def _check_prob(name: str, v: float) -> float:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a probability in [0, 1], got {v!r}") from None
+    if not (0.0 <= v <= 1.0):
+        raise ConfigError(f"{name} = {v} is outside the allowed range [0, 1]")
+    return v
+
+
+def guaranteed_success(success: np.ndarray) -> float:
+    """``max_x min_j x' success[:, j]``: the arrival probability the controller can guarantee
+    when it always transmits its best way and the attacker always jams its best way."""
+    from .matrix_game import solve
+
+    # The controller maximises success = minimises -success (rows minimise).
+    value, _, _ = solve(torch.as_tensor(-success, dtype=torch.float64)[None])
+    return float(-value[0])
+
+
+def make_game(
+    system: LinearSystem,
+    *,
+    N: int,
+    lam: float = 0.95,
+    lam_a: float = 0.4,
+    c_s: float = 2000.0,
+    c_a: float = 2000.0,
+    success=None,
+    cost_controller=None,
+    cost_attacker=None,
+    force_last: bool = True,
+    objective: str = "average",
+    eta: float = 1.0 - 1e-8,
+    horizon: int | None = None,
+    warn: bool = True,
+) -> SchedulingGame:
+    """Validate the game's parameters and build G^N for ``system``.
+
+    ``success`` (an ``m x n`` matrix), ``cost_controller`` (``m``) and ``cost_attacker`` (``n``)
+    give the general form; left ``None`` they are the paper's 2x2 game from ``lam, lam_a, c_s,
+    c_a``. Raises ``ValueError`` naming the field for every bad input; warns when condition (20)
+    fails (the untruncated game is then unbounded and the truncated value depends on ``N``).
+    """
+    if isinstance(N, bool) or not isinstance(N, (int, np.integer)) and not (isinstance(N, float) and N.is_integer()):
+        raise ConfigError(f"game.N must be an integer >= 2, got {N!r}")
+    N = int(N)
+    if N < 2:
+        raise ConfigError(f"game.N = {N} is too small (allowed: N >= 2)")
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"game.objective = {objective!r} is not one of {list(OBJECTIVES)}")
+    eta = float(eta)
+    if objective == "discounted" and not (0.0 < eta < 1.0):
+        raise ConfigError(f"game.eta = {eta} is outside the allowed range (0, 1) for objective=discounted")
+    if objective == "finite":
+        if horizon is None or isinstance(horizon, bool) or int(horizon) != horizon or int(horizon) < 1:
+            raise ConfigError(f"game.horizon must be an integer >= 1 for objective=finite, got {horizon!r}")
+        horizon = int(horizon)
+
+    if success is None:
+        lam = _check_prob("game.lam", lam)
+        lam_a = _check_prob("game.lam_a", lam_a)
+        if lam_a >= lam:
+            raise ConfigError(
+                f"game.lam_a = {lam_a} must be smaller than game.lam = {lam} (an attack lowers the success rate)"
+            )
+        success = np.array([[0.0, 0.0], [lam, lam_a]])
+    else:
+        try:
+            success = np.array(success, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError(f"game.success must be a matrix of probabilities, got {success!r}") from None
+        if success.ndim != 2 or min(success.shape) < 1:
+            raise ConfigError(f"game.success must be a matrix (controller actions x attacker actions), got shape {success.shape}")
+        if not np.all(np.isfinite(success)) or success.min() < 0 or success.max() > 1:
+            raise ConfigError(f"game.success has entries outside the allowed range [0, 1]: {success.tolist()}")
+    m, n = success.shape
+    if cost_controller is None:
+        if m != 2:
+            raise ConfigError(f"game.cost_controller is needed for a game with {m} controller actions")
+        cost_controller = [0.0, float(_vector("game.c_s", c_s, 1)[0])]
+    if cost_attacker is None:
+        if n != 2:
+            raise ConfigError(f"game.cost_attacker is needed for a game with {n} attacker actions")
+        cost_attacker = [0.0, float(_vector("game.c_a", c_a, 1)[0])]
+    cost_controller = _vector("game.cost_controller", cost_controller, m)
+    cost_attacker = _vector("game.cost_attacker", cost_attacker, n)
+
+    state_cost = cost_table(system, N)[:N]
+
+    threshold = condition20_threshold(system.A)
+    guaranteed = guaranteed_success(success)
+    bounded = bool(guaranteed > threshold)
+    if not bounded and warn:
+        what = f"game.lam_a = {success[-1, -1]:g}" if success.shape == (2, 2) else "the success matrix"
+        warnings.warn(
+            f"condition (20) fails: {what} gives a guaranteed success rate {guaranteed:.4g} <= "
+            f"1 - 1/rho(A)^2 = {threshold:.4g}. The untruncated game is unbounded; the truncated "
+            f"value is finite only because of the truncation and depends strongly on game.N = {N}.",
+            stacklevel=2,
+        )
+    if force_last and objective == "average" and success[-1, -1] == 0.0:
+        raise ConfigError(
+            "game.lam_a = 0 with the forced last state makes state N-1 absorbing: the average cost is "
+            "then that state's cost alone; use game.objective=discounted or game.force_last=false"
+        )
+    return SchedulingGame(
+        N=N,
+        success=success,
+        cost_controller=cost_controller,
+        cost_attacker=cost_attacker,
+        state_cost=state_cost,
+        force_last=bool(force_last),
+        objective=objective,
+        eta=eta,
+        horizon=horizon,
+        bounded=bounded,
+        condition20=float(threshold),
+        guaranteed_success=guaranteed,
+        system=system,
+    )
+
+
+def game_from_config(game_cfg, system: LinearSystem, warn: bool = True) -> SchedulingGame:
+    """Build the game from the ``game`` config group (keys as in ``conf/game/paper.yaml``)."""
+    from .system import _to_plain
+
+    g = _to_plain(game_cfg)
+    return make_game(
+        system,
+        N=g.get("N", 50),
+        lam=g.get("lam", 0.95),
+        lam_a=g.get("lam_a", 0.4),
+        c_s=g.get("c_s", 2000.0),
+        c_a=g.get("c_a", 2000.0),
+        success=g.get("success"),
+        cost_controller=g.get("cost_controller"),
+        cost_attacker=g.get("cost_attacker"),
+        force_last=g.get("force_last", True),
+        objective=g.get("objective", "average"),
+        eta=g.get("eta", 1.0 - 1e-8),
+        horizon=g.get("horizon"),
+        warn=warn,
+    )

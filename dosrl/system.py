@@ -1,0 +1,285 @@
+"""The plant, its LQR controller and its Kalman filter (Sections 2 and 3 of the paper).
+
+Conventions (see ``shared/paper/NOTES.md``):
+
+* ``x+ = A x + B u + w``, ``y = C x + v``, ``w ~ N(0, Q)``, ``v ~ N(0, R)``; stage cost
+  ``x'Wx + u'Uu``.
+* ``S`` solves the control DARE, ``F = (B'SB + U)^-1 B'SA`` and ``u = -F xhat``; ``L = -F``.
+* ``Pbar`` is the steady-state *posterior* (filtered) error covariance of the sensor's Kalman
+  filter, ``f(X) = A X A' + Q`` and the controller's covariance after a holding time ``tau`` is
+  ``f^tau(Pbar)``.
+* ``M = A'SA + W - S`` and the separated game's state cost is ``tr(M f^tau(Pbar))`` (eq. obja).
+
+The Riccati equations are solved by python-control (``dlqr``, ``dare``); nothing here iterates a
+Riccati map to convergence by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import control
+
+from .errors import ConfigError
+import numpy as np
+
+__all__ = [
+    "LinearSystem",
+    "make_system",
+    "lyapunov_map",
+    "spectral_radius",
+    "cost_table",
+    "kalman_posterior_sequence",
+    "finite_horizon_riccati",
+    "condition20_threshold",
+]
+
+_MATRICES = ("A", "B", "C", "Q", "R", "W", "U")
+
+
+def _as_matrix(name: str, value, prefix: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{prefix}{name} must be a matrix of numbers (a list of lists), got {value!r}") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2:
+        raise ConfigError(f"{prefix}{name} must be a matrix (a list of lists), got an array of {arr.ndim} dimensions")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{prefix}{name} has entries that are not finite numbers")
+    return arr
+
+
+def _check_spd(name: str, X: np.ndarray, prefix: str) -> None:
+    if X.shape[0] != X.shape[1]:
+        raise ConfigError(f"{prefix}{name} must be square, got shape {X.shape}")
+    if not np.allclose(X, X.T, rtol=1e-10, atol=1e-12):
+        raise ConfigError(f"{prefix}{name} must be symmetric positive definite; it is not symmetric")
+    if np.linalg.eigvalsh(X).min() <= 0:
+        raise ConfigError(
+            f"{prefix}{name} must be symmetric positive definite; its smallest eigenvalue is "
+            f"{np.linalg.eigvalsh(X).min():.3g} (allowed: > 0)"
+        )
+
+
+def _uncontrollable_unstable_modes(A: np.ndarray, B: np.ndarray) -> list[complex]:
+    """PBH test: eigenvalues with |lambda| >= 1 where rank [A - lambda I, B] < n."""
+    n = A.shape[0]
+    bad = []
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) >= 1 - 1e-12:
+            rank = np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-9)
+            if rank < n:
+                bad.append(complex(lam))
+    return bad
+
+
+def spectral_radius(A: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def lyapunov_map(A: np.ndarray, Q: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``f(X) = A X A' + Q``: one step of open-loop error growth (Proposition 1)."""
+    return A @ X @ A.T + Q
+
+
+def condition20_threshold(A: np.ndarray) -> float:
+    """Right-hand side of condition (20): the game is bounded if ``lam_a > 1 - 1/rho(A)^2``.
+
+    (The paper writes ``sigma_max`` but means the spectral radius.) For a stable ``A`` the
+    threshold is negative: every attack level is bounded.
+    """
+    rho = spectral_radius(A)
+    if rho == 0:
+        return -np.inf
+    return 1.0 - 1.0 / rho**2
+
+
+@dataclass(frozen=True)
+class LinearSystem:
+    """A validated plant with its steady-state LQR and Kalman quantities."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    W: np.ndarray
+    U: np.ndarray
+    S: np.ndarray = field(repr=False)
+    F: np.ndarray = field(repr=False)
+    P_prior: np.ndarray = field(repr=False)
+    Pbar: np.ndarray = field(repr=False)
+    kalman_gain: np.ndarray = field(repr=False)
+    M: np.ndarray = field(repr=False)
+    P0: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def n_x(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def feedback_gain(self) -> np.ndarray:
+        """``L = -F`` as printed in the paper (``u = L xhat``)."""
+        return -self.F
+
+    @property
+    def rho(self) -> float:
+        return spectral_radius(self.A)
+
+    @property
+    def lqg_constant(self) -> float:
+        """``tr(S Q)``: the part of the closed loop's average cost no scheduling can change."""
+        return float(np.trace(self.S @ self.Q))
+
+    def f(self, X: np.ndarray) -> np.ndarray:
+        return lyapunov_map(self.A, self.Q, X)
+
+
+def make_system(
+    A,
+    B,
+    C,
+    Q,
+    R,
+    W,
+    U,
+    P0=None,
+    *,
+    prefix: str = "system.",
+) -> LinearSystem:
+    """Validate a plant and compute ``S``, ``F``, ``Pbar``, ``M``.
+
+    Raises ``ValueError`` naming the offending field (``system.A`` ...) for shapes that do not
+    fit, weights or noise covariances that are not symmetric positive definite, ``(A, B)`` not
+    stabilisable or ``(A, C)`` not detectable.
+    """
+    mats = {name: _as_matrix(name, val, prefix) for name, val in zip(_MATRICES, (A, B, C, Q, R, W, U))}
+    A, B, C, Q, R, W, U = (mats[k] for k in _MATRICES)
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ConfigError(f"{prefix}A must be square, got shape {A.shape}")
+    if B.shape[0] != n:
+        raise ConfigError(f"{prefix}B must have {n} rows (the size of A), got shape {B.shape}")
+    if C.shape[1] != n:
+        raise ConfigError(f"{prefix}C must have {n} columns (the size of A), got shape {C.shape}")
+    m, p = B.shape[1], C.shape[0]
+    for name, size in (("Q", n), ("W", n), ("R", p), ("U", m)):
+        X = mats[name]
+        if X.shape != (size, size):
+            raise ConfigError(f"{prefix}{name} must be {size}x{size} to fit A, B, C; got shape {X.shape}")
+        _check_spd(name, X, prefix)
+    bad = _uncontrollable_unstable_modes(A, B)
+    if bad:
+        raise ConfigError(
+            f"({prefix}A, {prefix}B) is not stabilisable: the mode(s) {bad} with |lambda| >= 1 are uncontrollable"
+        )
+    bad = _uncontrollable_unstable_modes(A.T, C.T)
+    if bad:
+        raise ConfigError(
+            f"({prefix}A, {prefix}C) is not detectable: the mode(s) {bad} with |lambda| >= 1 are unobservable"
+        )
+    P0_arr = None
+    if P0 is not None:
+        P0_arr = _as_matrix("P0", P0, prefix)
+        if P0_arr.shape != (n, n):
+            raise ConfigError(f"{prefix}P0 must be {n}x{n}, got shape {P0_arr.shape}")
+        if not np.allclose(P0_arr, P0_arr.T) or np.linalg.eigvalsh(P0_arr).min() < 0:
+            raise ConfigError(f"{prefix}P0 must be symmetric positive semidefinite")
+
+    # Control DARE (eq. after (20)): F = (B'SB + U)^-1 B'SA.
+    F, S, _ = control.dlqr(A, B, W, U)
+    # Filter DARE on the dual system gives the *prior* covariance P; the posterior follows.
+    P, _, _ = control.dare(A.T, C.T, Q, R)
+    P = 0.5 * (P + P.T)
+    innov = C @ P @ C.T + R
+    K = P @ C.T @ np.linalg.inv(innov)
+    Pbar = P - K @ C @ P
+    Pbar = 0.5 * (Pbar + Pbar.T)
+    S = 0.5 * (S + S.T)
+    M = A.T @ S @ A + W - S
+    M = 0.5 * (M + M.T)
+    return LinearSystem(
+        A=A, B=B, C=C, Q=Q, R=R, W=W, U=U, S=S, F=np.asarray(F), P_prior=P, Pbar=Pbar,
+        kalman_gain=K, M=M, P0=P0_arr,
+    )
+
+
+def system_from_config(cfg) -> LinearSystem:
+    """Build a system from a mapping with keys ``A, B, C, Q, R, W, U`` (and optional ``P0``)."""
+    get = (lambda k: cfg.get(k)) if hasattr(cfg, "get") else (lambda k: getattr(cfg, k, None))
+    missing = [k for k in _MATRICES if get(k) is None]
+    if missing:
+        raise ConfigError(f"system.{missing[0]} is missing: a system needs A, B, C, Q, R, W, U")
+    vals = [_to_plain(get(k)) for k in _MATRICES]
+    return make_system(*vals, P0=_to_plain(get("P0")))
+
+
+def _to_plain(v):
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(v):
+            return OmegaConf.to_container(v, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return v
+
+
+def cost_table(system: LinearSystem, N: int, M: np.ndarray | None = None, P_start: np.ndarray | None = None) -> np.ndarray:
+    """``c[tau] = tr(M f^tau(Pbar))`` for ``tau = 0..N`` (the state cost of eq. obja_2).
+
+    Raises ``ValueError`` naming the first ``tau`` at which the table overflows float64: a
+    truncation that deep cannot be represented (the table grows like ``rho(A)^(2 tau)``).
+    """
+    M = system.M if M is None else M
+    X = system.Pbar if P_start is None else P_start
+    out = np.empty(N + 1)
+    A, Q = system.A, system.Q
+    with np.errstate(over="ignore", invalid="ignore"):
+        for tau in range(N + 1):
+            out[tau] = np.trace(M @ X)
+            if not np.isfinite(out[tau]):
+                raise ConfigError(
+                    f"game.N = {N} is too large for this system: tr(M f^tau(Pbar)) overflows float64 at "
+                    f"tau = {tau} (it grows like rho(A)^(2 tau), rho(A) = {system.rho:.4g}); allowed: N < {tau}"
+                )
+            X = A @ X @ A.T + Q
+    return out
+
+
+def kalman_posterior_sequence(system: LinearSystem, P0: np.ndarray, K: int) -> np.ndarray:
+    """Transient posterior covariances ``P_k^s`` for ``k = 0..K-1`` from ``P_0^s = P0`` (eq. xks)."""
+    A, C, Q, R = system.A, system.C, system.Q, system.R
+    out = np.empty((K, system.n_x, system.n_x))
+    X = np.asarray(P0, dtype=np.float64)
+    for k in range(K):
+        out[k] = X
+        prior = A @ X @ A.T + Q
+        gain = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + R)
+        X = prior - gain @ C @ prior
+        X = 0.5 * (X + X.T)
+    return out
+
+
+def finite_horizon_riccati(system: LinearSystem, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Backward Riccati recursion of eq. (siter): ``S_K = W``, gains ``F_k``, and
+    ``M_k = A'S_{k+1}A + W - S_k`` for ``k = 0..K-1``.
+
+    Returns ``(S, F, M)`` with ``S`` of length ``K + 1`` and ``F``, ``M`` of length ``K``.
+    """
+    A, B, W, U = system.A, system.B, system.W, system.U
+    n, m = B.shape
+    S = np.empty((K + 1, n, n))
+    F = np.empty((K, m, n))
+    M = np.empty((K, n, n))
+    S[K] = W
+    for k in range(K - 1, -1, -1):
+        Sn = S[k + 1]
+        F[k] = np.linalg.solve(B.T @ Sn @ B + U, B.T @ Sn @ A)
+        Sk = A.T @ Sn @ A + W - A.T @ Sn @ B @ F[k]
+        S[k] = 0.5 * (Sk + Sk.T)
+        Mk = A.T @ Sn @ A + W - S[k]
+        M[k] = 0.5 * (Mk + Mk.T)
+    return S, F, M
+
