@@ -34,6 +34,7 @@ def solve_command(cfg: DictConfig) -> dict:
         objective=game.objective,
         config=app.resolved_config(cfg),
         state=extra.pop("_state", None),
+        overrides=app.task_overrides(),
     )
     summary = app.make_summary(cfg, system, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
     app.write_outputs(out, summary)

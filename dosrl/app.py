@@ -71,6 +71,16 @@ def run_dir() -> Path:
         return Path.cwd()
 
 
+def task_overrides() -> list[str]:
+    """The command line's Hydra overrides of the running job (empty outside Hydra)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return list(HydraConfig.get().overrides.task)
+    except (ValueError, ImportError):
+        return []
+
+
 def _in_multirun() -> bool:
     try:
         from hydra.core.hydra_config import HydraConfig

@@ -60,7 +60,8 @@ def _json_default(o):
 
 
 def save_checkpoint(path, *, solver: str, signature: dict, controller, attacker, value: float | None = None,
-                    objective: str = "average", config: dict | None = None, state: dict | None = None) -> Path:
+                    objective: str = "average", config: dict | None = None, state: dict | None = None,
+                    overrides: list[str] | None = None) -> Path:
     path = Path(path)
     payload = {
         "format": FORMAT,
@@ -72,6 +73,7 @@ def save_checkpoint(path, *, solver: str, signature: dict, controller, attacker,
         "attacker": torch.as_tensor(np.asarray(attacker), dtype=torch.float64),
         "value": value,
         "config": config,
+        "overrides": list(overrides or []),  # the command line that made it (Hydra overrides)
         "state": state,
     }
     _atomic(path, lambda fh: torch.save(payload, fh))

@@ -288,3 +288,172 @@ def finite_rates(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> tuple[fl
         np.add.at(new, nxt, dist * (1.0 - q))
         dist = new
     return float(p_t / K), float(p_a / K)
+
+
+def rare_state_share(game: SchedulingGame, x: np.ndarray, y: np.ndarray, T: int, visits: float = 30.0) -> float:
+    """Share of ``|J~|`` contributed by states expected to be visited fewer than ``visits``
+    times in ``T`` steps. Costs grow like ``rho(A)^(2 tau)``: when this share is large a
+    simulation of length ``T`` cannot see the states its average depends on, and its batch-means
+    standard error understates the error (the estimate is biased low in practice)."""
+    ev = evaluate_pair(game, x, y, eta=1.0)
+    r, _ = _pair_chain(game, x, y)
+    contrib = np.abs(ev.stationary * r)
+    rare = ev.stationary * T < visits
+    return float(contrib[rare].sum() / max(contrib.sum(), 1e-300))
+
+
+def untruncated_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray, max_extra: int = 20000) -> float:
+    """Average cost of the pair in the *untruncated* game, the last state's play extended to all
+    ``tau >= N - 1``: what the closed loop (whose holding time is not capped) actually pays.
+    ``inf`` when the tail diverges (``(1 - q_{N-1}) rho(A)^2 >= 1``)."""
+    from .system import cost_table
+
+    ev = evaluate_pair(game, x, y, eta=1.0)
+    q = float(ev.arrival[-1])
+    if q <= 0.0:
+        return float("inf")
+    fail = 1.0 - q
+    ratio = fail * max(game.system.rho ** 2, 1.0)  # geometric rate of the tail's terms
+    if ratio >= 1.0:
+        return float("inf")
+    L = int(min(max_extra, 1.5 * np.log(1e-17) / np.log(ratio) + 10)) if ratio > 0 else 1
+    try:
+        c = cost_table(game.system, game.N + L)
+    except ConfigError:
+        return float("inf")
+    xs, ys = x[-1], y[-1]
+    acost = float(xs @ game.action_cost @ ys)
+    tail = c[game.N: game.N + L + 1]  # state cost after a failure from tau = N-1, N, ...
+    weights = q * fail ** np.arange(tail.size)  # P(the tail excursion sits at depth t)
+    if weights[-1] * tail[-1] > 1e-12 * abs(weights[:-1] @ tail[:-1]):
+        return float("inf")  # not summable within max_extra steps: the tail diverges
+    r_tail = acost + q * c[0] + fail * float(weights @ tail)
+    r, _ = _pair_chain(game, x, y)
+    # the mass at the aggregated state is spread geometrically over tau >= N-1; the stage cost
+    # there is the tail's mean
+    return float(ev.stationary[:-1] @ r[:-1] + ev.stationary[-1] * r_tail)
+
+
+# --------------------------------------------------------------------------------------------
+# python -m dosrl.evaluate
+
+
+def _model_overrides(overrides: list[str]) -> list[str]:
+    """Overrides that define the model (system and game), as given on a command line."""
+    keep = []
+    for o in overrides:
+        key = o.lstrip("+~").split("=", 1)[0]
+        if key.split(".", 1)[0] in ("system", "game"):
+            keep.append(o)
+    return keep
+
+
+def _policies_for(cfg, game):
+    """(controller, attacker, source) from ``checkpoint=`` or ``policy=``."""
+    from .checkpoint import check_signature, load_checkpoint
+    from .policies import random_policy, threshold_policy
+
+    pol = cfg.get("policy")
+    if cfg.get("checkpoint") and pol:
+        raise ConfigError("give either checkpoint=PATH or policy=threshold|random, not both")
+    if cfg.get("checkpoint"):
+        data = load_checkpoint(cfg.checkpoint)
+        check_signature(data, game, f"checkpoint {cfg.checkpoint}")
+        x, y = data["controller"].numpy(), data["attacker"].numpy()
+        if x.ndim != 2:
+            raise ConfigError(f"checkpoint {cfg.checkpoint} holds a time-varying (finite-horizon) policy; "
+                              "Monte Carlo evaluation takes stationary policies")
+        return x, y, f"checkpoint {cfg.checkpoint}"
+    if not pol:
+        raise ConfigError("nothing to evaluate: give checkpoint=PATH or policy=threshold|random")
+    N, m, n = game.N, game.n_controller, game.n_attacker
+    if pol.name == "threshold":
+        return (threshold_policy(N, m, pol.controller), threshold_policy(N, n, pol.attacker),
+                f"thresholds (controller {pol.controller}, attacker {pol.attacker})")
+    if pol.name == "random":
+        return random_policy(N, m), random_policy(N, n), "uniform random"
+    raise ConfigError(f"policy = {pol.name!r} is not one of ['threshold', 'random']")
+
+
+def evaluate_command(cfg) -> dict:
+    from . import app
+    from .checkpoint import load_checkpoint
+    from .montecarlo import monte_carlo
+
+    ev_cfg = cfg.eval
+    if cfg.get("checkpoint"):
+        # The checkpoint's own game, with this command line's system/game overrides on top.
+        saved = load_checkpoint(cfg.checkpoint).get("overrides") or []
+        model_cfg = app.compose(_model_overrides(saved) + _model_overrides(app.task_overrides()))
+        system, game = app.build(model_cfg)
+    else:
+        system, game = app.build(cfg)
+    x, y, source = _policies_for(cfg, game)
+    mode = str(ev_cfg.attacker)
+    nash = None
+    if mode == "policy":
+        nash = nash_conv(game, x, y, eta=1.0)["nash_conv"]
+    elif mode == "best_response":
+        _, y = best_response(game, x, "attacker", eta=1.0)
+        source += ", attacker: exact best response"
+    elif mode == "q_learning":
+        from .solvers.nash_q import adaptive_attacker_run
+
+        return adaptive_attacker_run(cfg, system, game, x, source)
+    else:
+        raise ConfigError(f"eval.attacker = {mode!r} is not one of ['policy', 'best_response', 'q_learning']")
+    res = monte_carlo(
+        game, x, y, env=str(ev_cfg.env), T=ev_cfg.T, batch=ev_cfg.batch, seed=int(ev_cfg.seed),
+        burn_in=ev_cfg.get("burn_in"), device=str(cfg.get("device", "cpu")), method=str(ev_cfg.get("method", "fused")),
+    )
+    out = res.as_dict()
+    out.update({
+        "nash_conv": nash,
+        "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
+        "attacker": mode,
+        "policy": source,
+        "T": int(ev_cfg.T),
+        "seed": int(ev_cfg.seed),
+        "N": game.N,
+        "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
+    })
+    app.write_outputs(app.run_dir(), out, "eval.json")
+    print(format_eval(out), flush=True)
+    print(f"  eval: {app.run_dir() / 'eval.json'}", flush=True)
+    return out
+
+
+def format_eval(r: dict) -> str:
+    lines = [
+        f"dosrl.evaluate — {r['policy']} on {r['env']} (N = {r['N']})",
+        f"  Monte Carlo cost       {r['avg_cost']:.6g} +- {r['stderr']:.3g}  ({r['steps']} steps, {r['batch']} envs, burn-in {r['burn_in']})",
+        f"  predicted (exact)      {r['predicted_cost']:.6g}" + ("   [tr(SQ) + J~]" if r["env"] == "closed_loop" else "   [J~]"),
+    ]
+    if r.get("z_score") is not None:
+        lines.append(f"  (MC - exact) / stderr  {r['z_score']:+.2f}")
+    if r["env"] == "closed_loop" and r["predicted_cost_untruncated"] != r["predicted_cost"]:
+        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  (the closed loop does not cap tau at N-1)")
+    lines += [
+        f"  p_transmit, p_attack   {r['p_transmit']:.4f}, {r['p_attack']:.4f}",
+        f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
+        f"  speed                  {r['steps_per_s']:.3g} env-steps/s ({r['seconds']:.2f} s)",
+    ]
+    if not r["reliable"]:
+        lines.append(f"  warning: {100 * r['rare_state_share']:.1f}% of the value sits in rarely visited states; raise eval.T")
+    return "\n".join(lines)
+
+
+def _hydra_entry():
+    import hydra
+
+    from . import app
+
+    @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+    def _main(cfg):
+        return app.guarded(evaluate_command)(cfg)
+
+    _main()
+
+
+if __name__ == "__main__":
+    _hydra_entry()

@@ -1,0 +1,15 @@
+# python -m dosrl.evaluate checkpoint=PATH | policy=threshold|random [eval.* ...]
+defaults:
+  - config
+  - policy: null
+  - _self_
+
+checkpoint: null     # a policy.pt written by python -m dosrl
+eval:
+  env: scheduling    # scheduling (G^N) | closed_loop (plant, filter, channel, LQG controller)
+  T: 1000000         # measured steps, spread over eval.batch parallel environments
+  batch: 10000
+  seed: 0
+  attacker: policy   # policy | best_response (exact, to the controller's policy) | q_learning
+  burn_in: null      # null: 0 for scheduling (stationary start), 200 for closed_loop
+  method: fused      # fused (one draw per step, fast) | kernel (the environments' step kernels)

@@ -1,0 +1,2 @@
+# Both players uniform over their actions.
+name: random

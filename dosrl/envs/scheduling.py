@@ -1,0 +1,186 @@
+"""``SchedulingGameEnv``: the separated game G^N as a batched two-player TorchRL environment.
+
+Layout (TorchRL multi-agent, one agent per group; ``*B`` is the batch):
+
+* ``("controller", "action")``, ``("attacker", "action")`` — categorical over that player's
+  actions (0 = idle), shape ``*B``;
+* ``("<group>", "tau")`` — the holding time ``tau_{k-1}`` (int64, ``*B``), and
+  ``("<group>", "observation")`` — ``tau / (N - 1)`` (float32, ``*B x 1``) for function
+  approximators; ``("<group>", "action_mask")`` — the actions allowed now (only the forced one
+  at ``N - 1``, eq. prob_Q);
+* ``("controller", "reward") = -cost``, ``("attacker", "reward") = +cost`` (zero-sum,
+  ``*B x 1``, float64), with ``stage_cost`` and ``arrival`` at the root.
+
+The environment never exposes ``lam``, ``lam_a`` or the transition law: learners only see
+holding times, costs and whether a packet arrived (the acknowledgement both players observe).
+The game is continuing: ``done`` stays False (truncate with TorchRL's ``StepCounter``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ..game import SchedulingGame
+
+__all__ = ["SchedulingGameEnv", "SchedulingKernel", "GROUPS"]
+
+GROUPS = ("controller", "attacker")
+
+
+class SchedulingKernel:
+    """The game's transition as pure tensor arithmetic, shared by ``_step`` and Monte Carlo."""
+
+    def __init__(self, game: SchedulingGame, device="cpu"):
+        self.N = game.N
+        self.n_controller, self.n_attacker = game.n_controller, game.n_attacker
+        self.forced = game.forced
+        to = dict(device=device, dtype=torch.float64)
+        self.success = torch.as_tensor(game.success.reshape(-1), **to)
+        self.action_cost = torch.as_tensor(game.action_cost.reshape(-1), **to)
+        self.state_cost = torch.as_tensor(game.state_cost, **to)
+
+    def enforce(self, tau: torch.Tensor, a_c: torch.Tensor, a_a: torch.Tensor):
+        """Apply the forced actions at ``N - 1``."""
+        if self.forced is None:
+            return a_c, a_a
+        last = tau == self.N - 1
+        return a_c.masked_fill(last, self.forced[0]), a_a.masked_fill(last, self.forced[1])
+
+    def step(self, tau, a_c, a_a, u):
+        """One step from holding time ``tau`` with (enforced) actions and a uniform draw ``u``.
+
+        Returns ``(tau_next, cost, arrived)``: arrival with probability ``success[a_c, a_a]``,
+        ``tau_next = 0`` on arrival else ``min(tau + 1, N - 1)``, and the stage cost at
+        ``tau_next`` (the cost uses ``tau_k``, after the step's transmission).
+        """
+        idx = a_c * self.n_attacker + a_a
+        arrived = u < self.success[idx]
+        tau_next = torch.where(arrived, 0, (tau + 1).clamp_(max=self.N - 1))
+        cost = self.action_cost[idx] + self.state_cost[tau_next]
+        return tau_next, cost, arrived
+
+
+def _group_specs(N: int, n_actions: int, shape, device) -> Composite:
+    return Composite(
+        tau=Categorical(N, shape=shape, dtype=torch.int64, device=device),
+        observation=Bounded(0.0, 1.0, shape=(*shape, 1), dtype=torch.float32, device=device),
+        action_mask=Categorical(2, shape=(*shape, n_actions), dtype=torch.bool, device=device),
+        shape=shape,
+        device=device,
+    )
+
+
+class SchedulingGameEnv(EnvBase):
+    """G^N, batched and vectorised; ``reset`` starts at ``tau = 0`` or from ``initial_distribution``."""
+
+    batch_locked = True
+
+    def __init__(self, game: SchedulingGame, batch_size=(), device="cpu", seed: int | None = None,
+                 initial_distribution=None):
+        batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
+        super().__init__(device=device, batch_size=batch_size)
+        self.game = game
+        self.kernel = SchedulingKernel(game, device=self.device)
+        self.initial_distribution = (
+            None if initial_distribution is None
+            else torch.as_tensor(np.asarray(initial_distribution), dtype=torch.float64, device=self.device)
+        )
+        self.rng = torch.Generator(device=self.device)
+        self._make_specs()
+        self.set_seed(0 if seed is None else seed)
+
+    # -- specs, built once -------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        B, d, g = self.batch_size, self.device, self.game
+        sizes = {"controller": g.n_controller, "attacker": g.n_attacker}
+        self.observation_spec = Composite(
+            {grp: _group_specs(g.N, sizes[grp], B, d) for grp in GROUPS},
+            tau=Categorical(g.N, shape=B, dtype=torch.int64, device=d),
+            stage_cost=Unbounded(shape=(*B, 1), dtype=torch.float64, device=d),
+            arrival=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=d),
+            shape=B,
+            device=d,
+        )
+        self.action_spec = Composite(
+            {grp: Composite(action=Categorical(sizes[grp], shape=B, dtype=torch.int64, device=d), shape=B, device=d)
+             for grp in GROUPS},
+            shape=B,
+            device=d,
+        )
+        self.reward_spec = Composite(
+            {grp: Composite(reward=Unbounded(shape=(*B, 1), dtype=torch.float64, device=d), shape=B, device=d)
+             for grp in GROUPS},
+            shape=B,
+            device=d,
+        )
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=d),
+            terminated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=d),
+            truncated=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=d),
+            shape=B,
+            device=d,
+        )
+
+    def _masks(self, tau: torch.Tensor):
+        out = {}
+        sizes = {"controller": self.game.n_controller, "attacker": self.game.n_attacker}
+        for k, grp in enumerate(GROUPS):
+            mask = torch.ones(*tau.shape, sizes[grp], dtype=torch.bool, device=self.device)
+            if self.game.forced is not None:
+                last = (tau == self.game.N - 1).unsqueeze(-1)
+                only = torch.zeros(sizes[grp], dtype=torch.bool, device=self.device)
+                only[self.game.forced[k]] = True
+                mask = torch.where(last, only, mask)
+            out[grp] = mask
+        return out
+
+    def _observe(self, tau: torch.Tensor, cost: torch.Tensor, arrived: torch.Tensor) -> TensorDict:
+        obs = (tau.to(torch.float32) / max(self.game.N - 1, 1)).unsqueeze(-1)
+        masks = self._masks(tau)
+        td = TensorDict(
+            {grp: TensorDict({"tau": tau, "observation": obs, "action_mask": masks[grp]}, batch_size=tau.shape)
+             for grp in GROUPS},
+            batch_size=tau.shape,
+            device=self.device,
+        )
+        td.set("tau", tau)
+        td.set("stage_cost", cost.unsqueeze(-1))
+        td.set("arrival", arrived.unsqueeze(-1))
+        return td
+
+    # -- dynamics ----------------------------------------------------------------------------
+    def _initial_tau(self, shape) -> torch.Tensor:
+        if self.initial_distribution is None:
+            return torch.zeros(shape, dtype=torch.int64, device=self.device)
+        n = int(np.prod(shape)) if len(shape) else 1
+        draw = torch.multinomial(self.initial_distribution, n, replacement=True, generator=self.rng)
+        return draw.reshape(shape)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        tau = self._initial_tau(self.batch_size)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            keep = ~tensordict.get("_reset").reshape(self.batch_size)
+            tau = torch.where(keep, tensordict.get("tau"), tau)
+        zeros = torch.zeros(self.batch_size, dtype=torch.float64, device=self.device)
+        td = self._observe(tau, zeros, torch.zeros(self.batch_size, dtype=torch.bool, device=self.device))
+        return td.update(self.done_spec.zero())
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tau = tensordict.get("tau")
+        a_c = tensordict.get(("controller", "action"))
+        a_a = tensordict.get(("attacker", "action"))
+        a_c, a_a = self.kernel.enforce(tau, a_c, a_a)
+        u = torch.rand(tau.shape, generator=self.rng, device=self.device, dtype=torch.float64)
+        tau_next, cost, arrived = self.kernel.step(tau, a_c, a_a, u)
+        out = self._observe(tau_next, cost, arrived)
+        out.set(("controller", "reward"), -cost.unsqueeze(-1))
+        out.set(("attacker", "reward"), cost.unsqueeze(-1))
+        return out.update(self.done_spec.zero())
+
+    def _set_seed(self, seed: int | None):
+        self.rng.manual_seed(int(seed) if seed is not None else 0)
+        return seed
