@@ -24,18 +24,19 @@ def solve_command(cfg: DictConfig) -> dict:
     out = app.run_dir()
     solver = str(cfg.solver.name)
     sol, extra = app.solver_function(solver)(cfg, game, out)
-    ckpt = save_checkpoint(
-        out / str(cfg.get("checkpoint_name", "policy.pt")),
-        solver=solver,
-        signature=game.signature(),
-        controller=sol.controller,
-        attacker=sol.attacker,
-        value=sol.value,
-        objective=game.objective,
-        config=app.resolved_config(cfg),
-        state=extra.pop("_state", None),
-        overrides=app.task_overrides(),
-    )
+    ckpt = out / str(cfg.get("checkpoint_name", "policy.pt"))
+    if not extra.pop("_checkpoint_written", False):  # learners write their own (with training state)
+        save_checkpoint(
+            ckpt,
+            solver=solver,
+            signature=game.signature(),
+            controller=sol.controller,
+            attacker=sol.attacker,
+            value=sol.value,
+            objective=game.objective,
+            config=app.resolved_config(cfg),
+            overrides=app.task_overrides(),
+        )
     summary = app.make_summary(cfg, system, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
     app.write_outputs(out, summary)
     print(app.format_report(summary, game), flush=True)

@@ -368,8 +368,9 @@ def _policies_for(cfg, game):
         raise ConfigError("nothing to evaluate: give checkpoint=PATH or policy=threshold|random")
     N, m, n = game.N, game.n_controller, game.n_attacker
     if pol.name == "threshold":
+        own = cfg.eval.get("attacker", "policy") == "policy"
         return (threshold_policy(N, m, pol.controller), threshold_policy(N, n, pol.attacker),
-                f"thresholds (controller {pol.controller}, attacker {pol.attacker})")
+                f"thresholds (controller {pol.controller}" + (f", attacker {pol.attacker})" if own else ")"))
     if pol.name == "random":
         return random_policy(N, m), random_policy(N, n), "uniform random"
     raise ConfigError(f"policy = {pol.name!r} is not one of ['threshold', 'random']")

@@ -14,9 +14,9 @@ from dosrl.solvers.exact import solve_stationary
 from dosrl.system import make_system
 
 
-def run_dosrl(tmp_path, *args, module="dosrl"):
+def run_dosrl(tmp_path, *args, module="dosrl", run="run"):
     return subprocess.run(
-        [sys.executable, "-m", module, *args, f"hydra.run.dir={tmp_path}/run", f"hydra.sweep.dir={tmp_path}/multi"],
+        [sys.executable, "-m", module, *args, f"hydra.run.dir={tmp_path}/{run}", f"hydra.sweep.dir={tmp_path}/multi"],
         capture_output=True, text=True, cwd=tmp_path, timeout=300,
     )
 

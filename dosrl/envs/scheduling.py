@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 
 from ..game import SchedulingGame
 
-__all__ = ["SchedulingGameEnv", "SchedulingKernel", "GROUPS"]
+__all__ = ["SchedulingGameEnv", "SchedulingKernel", "TransitionSampler", "GROUPS"]
 
 GROUPS = ("controller", "attacker")
 
@@ -184,3 +184,46 @@ class SchedulingGameEnv(EnvBase):
     def _set_seed(self, seed: int | None):
         self.rng.manual_seed(int(seed) if seed is not None else 0)
         return seed
+
+    def transition_sampler(self) -> "TransitionSampler":
+        """The model-free interface of this environment for fast vectorised learners."""
+        return TransitionSampler(self)
+
+
+class TransitionSampler:
+    """What a model-free learner may use of G^N: the state and action counts (from the specs),
+    the action masks the players observe, and sampled transitions ``(tau, a_c, a_a) ->
+    (tau', cost)``. It exposes no success probabilities, costs tables or transition law."""
+
+    def __init__(self, env: "SchedulingGameEnv"):
+        kernel, rng, device = env.kernel, env.rng, env.device
+        self.n_states = int(env.observation_spec["tau"].space.n)
+        self.n_controller = int(env.action_spec["controller", "action"].space.n)
+        self.n_attacker = int(env.action_spec["attacker", "action"].space.n)
+        self.device = device
+        taus = torch.arange(self.n_states, device=device)
+        masks = env._masks(taus)
+        self._masks = (masks["controller"], masks["attacker"])
+
+        def step(tau, a_c, a_a):
+            a_c, a_a = kernel.enforce(tau, a_c, a_a)
+            u = torch.rand(tau.shape, generator=rng, device=device, dtype=torch.float64)
+            tau_next, cost, _ = kernel.step(tau, a_c, a_a, u)
+            return tau_next, cost, a_c, a_a
+
+        self._step = step
+        self._rng = rng
+
+    def masks(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Allowed actions per state, ``[N, m]`` and ``[N, n]`` (what ``action_mask`` shows)."""
+        return self._masks
+
+    def step(self, tau: torch.Tensor, a_c: torch.Tensor, a_a: torch.Tensor):
+        """Play one step in every environment: ``(tau_next, cost, played a_c, played a_a)``."""
+        return self._step(tau, a_c, a_a)
+
+    def rng_state(self) -> torch.Tensor:
+        return self._rng.get_state()
+
+    def set_rng_state(self, state: torch.Tensor) -> None:
+        self._rng.set_state(state)

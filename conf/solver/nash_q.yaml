@@ -1,0 +1,16 @@
+# Tabular Nash-Q (minimax-Q), model-free, vectorised over `batch` environments.
+name: nash_q
+objective: average        # average (RVI: c + V(s') - V(0)) | discounted (c + eta V(s') - V(0)) | discounted_plain
+eta: null                 # discount for the discounted objectives; null: game.eta
+steps: 300000000          # env-steps budget (about 20-30 s at 1.5e7 steps/s on 2 cores)
+batch: 100000             # parallel environments
+omega: 0.7                # step size 1 / n^omega per (state, joint action)
+eps_start: 0.2            # uniform exploration, decaying linearly (GLIE) ...
+eps_end: 0.01
+eps_decay_steps: 200000000
+reset_prob: 0.1           # exploring restarts: reach the rarely visited deep holding times
+seed: 0
+eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
+checkpoint_every: 100000000
+resume: null              # path of a nash_q checkpoint to continue
+progress: true
