@@ -36,7 +36,11 @@ SOLVERS = {
 
 
 def build(cfg: DictConfig, warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
-    """The system and the game of a resolved config."""
+    """The system and the game of a resolved config (and the job's torch thread count)."""
+    if cfg.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(cfg.threads))
     system = system_from_config(cfg.system)
     game = game_from_config(cfg.game, system, warn=warn)
     return system, game
@@ -278,3 +282,24 @@ def write_outputs(out_dir: Path, summary: dict, name: str = "summary.json") -> P
 
 def resolved_config(cfg: DictConfig) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """A short fingerprint of what a run computes (its resolved config, Hydra's own keys aside)."""
+    import hashlib
+    import json
+
+    data = {k: v for k, v in resolved_config(cfg).items() if k not in ("hydra", "skip_existing")}
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def finished(out_dir: Path, fingerprint: str) -> bool:
+    """Whether ``out_dir`` holds a complete run of the config with this fingerprint."""
+    import json
+
+    path = Path(out_dir) / "summary.json"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(data.get("complete")) and data.get("config_hash") == fingerprint

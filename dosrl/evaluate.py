@@ -403,24 +403,33 @@ def evaluate_command(cfg) -> dict:
         return adaptive_attacker_run(cfg, system, game, x, source)
     else:
         raise ConfigError(f"eval.attacker = {mode!r} is not one of ['policy', 'best_response', 'q_learning']")
+    out = mc_report(game, x, y, ev_cfg, source, nash, device=str(cfg.get("device", "cpu")), attacker=mode)
+    app.write_outputs(app.run_dir(), out, "eval.json")
+    print(format_eval(out), flush=True)
+    print(f"  eval: {app.run_dir() / 'eval.json'}", flush=True)
+    return out
+
+
+def mc_report(game, x, y, ev_cfg, source: str, nash, device="cpu", attacker="policy") -> dict:
+    """Monte Carlo score of a pair with its exact prediction: the contents of ``eval.json``."""
+    from .montecarlo import monte_carlo
+
     res = monte_carlo(
-        game, x, y, env=str(ev_cfg.env), T=ev_cfg.T, batch=ev_cfg.batch, seed=int(ev_cfg.seed),
-        burn_in=ev_cfg.get("burn_in"), device=str(cfg.get("device", "cpu")), method=str(ev_cfg.get("method", "fused")),
+        game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
+        batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"),
+        device=device, method=str(ev_cfg.get("method", "fused")),
     )
     out = res.as_dict()
     out.update({
         "nash_conv": nash,
         "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
-        "attacker": mode,
+        "attacker": attacker,
         "policy": source,
-        "T": int(ev_cfg.T),
-        "seed": int(ev_cfg.seed),
+        "T": int(ev_cfg.get("T", 1_000_000)),
+        "seed": int(ev_cfg.get("seed", 0)),
         "N": game.N,
         "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
     })
-    app.write_outputs(app.run_dir(), out, "eval.json")
-    print(format_eval(out), flush=True)
-    print(f"  eval: {app.run_dir() / 'eval.json'}", flush=True)
     return out
 
 
