@@ -32,6 +32,7 @@ CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 SOLVERS = {
     "exact": "dosrl.solvers.exact:run",
     "nash_q": "dosrl.solvers.nash_q:run",
+    "minimax_dqn": "dosrl.solvers.minimax_dqn:run",
 }
 
 
