@@ -379,7 +379,6 @@ def _policies_for(cfg, game):
 def evaluate_command(cfg) -> dict:
     from . import app
     from .checkpoint import load_checkpoint
-    from .montecarlo import monte_carlo
 
     ev_cfg = cfg.eval
     if cfg.get("checkpoint"):

@@ -18,7 +18,6 @@ players are forced to their last action (the paper's ``(1, 1)``, eq. prob_Q) unl
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, field
 

@@ -99,7 +99,7 @@ class _Outcomes:
         x, y = controller.copy(), attacker.copy()
         if game.forced is not None:
             x[-1], y[-1] = np.eye(game.n_controller)[game.forced[0]], np.eye(game.n_attacker)[game.forced[1]]
-        m, n, N = game.n_controller, game.n_attacker, game.N
+        n, N = game.n_attacker, game.N
         p = game.success
         joint = np.einsum("si,sj->sij", x, y)
         law = np.stack([joint * (1.0 - p), joint * p], axis=-1).reshape(N, -1)  # outcome o = (i, j, arr)

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import warnings
 
-import numpy as np
-
 from dosrl.app import build, compose
 from dosrl.checkpoint import load_checkpoint
 from dosrl.envs import SchedulingGameEnv

@@ -1,6 +1,5 @@
 """Section 5: the paper's claims on exact solutions, and the sweep machinery end to end."""
 
-import json
 import subprocess
 import sys
 import warnings

@@ -27,7 +27,7 @@ from torchrl.data import Unbounded
 
 from ..game import SchedulingGame
 from ..system import finite_horizon_riccati, kalman_posterior_sequence
-from .scheduling import GROUPS, SchedulingGameEnv, SchedulingKernel
+from .scheduling import SchedulingGameEnv, SchedulingKernel
 
 __all__ = ["NetworkedControlEnv", "ClosedLoopKernel"]
 

@@ -37,7 +37,6 @@ import math
 import time
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictParams
 from tensordict.nn import TensorDictModule
@@ -363,47 +362,27 @@ class MinimaxDQN:
 
 def run(cfg, game, out_dir):
     """``solver=minimax_dqn`` for ``python -m dosrl``."""
-    from ..app import resolved_config, task_overrides
-    from ..envs import SchedulingGameEnv
-    from .exact import Solution, solve as exact_solve
-    from .monitor import Monitor, game_fingerprint, load_resume_state
-    from .nash_q import _positive_int
+    from .exact import Solution
+    from .monitor import TrainingRun
 
-    scfg = cfg.solver
-    settings = DQNSettings.from_config(scfg, game)
-    every = _positive_int(scfg, "eval_every", 1_000_000)
-    ckpt_every = _positive_int(scfg, "checkpoint_every", 10_000_000)
-    device = str(cfg.get("device", "cpu"))
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
-    env = SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1)
-    learner = MinimaxDQN(env, settings, device=device)
-    if scfg.get("resume"):
-        learner.load_state_dict(load_resume_state(scfg.resume, game, "minimax_dqn")["learner"])
-    exact = exact_solve(game)
-    mon = Monitor(out_dir, game, "minimax_dqn", settings.steps, learner.env_steps, progress=bool(scfg.get("progress", True)))
-    mon.exact_value = exact.value
-    ckpt_path = out_dir / str(cfg.get("checkpoint_name", "policy.pt"))
-    config, overrides = resolved_config(cfg), task_overrides()
-    include_buffer = bool(scfg.get("checkpoint_buffer", True))
+    settings = DQNSettings.from_config(cfg.solver, game)
+    tr = TrainingRun(cfg, game, out_dir, "minimax_dqn", lambda env, dev: MinimaxDQN(env, settings, device=dev),
+                     settings.steps, eval_every=1_000_000, checkpoint_every=10_000_000)
+    learner, mon = tr.learner, tr.mon
+    include_buffer = bool(cfg.solver.get("checkpoint_buffer", True))
 
     def save():
-        st = learner.state_dict()  # before refreshing: the behaviour tables resume as they were
+        st = learner.state_dict()  # before any refresh: the behaviour tables resume as they were
         if not include_buffer:
             st.pop("buffer")
-        state = {"learner": st, "game": game_fingerprint(game)}
         _, x, y = learner.tables()  # the checkpoint's policy: the current network's stage equilibria
-        mon.save(ckpt_path, solver="minimax_dqn", game=game, x=x.cpu().numpy(), y=y.cpu().numpy(),
-                 value=learner.value_estimate, cfg=config, state=state, overrides=overrides)
+        tr.save(st, x.cpu().numpy(), y.cpu().numpy())
 
     t0 = time.perf_counter()
     g0 = learner.grad_steps
-    next_eval = (learner.env_steps // every + 1) * every
-    next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
     while learner.env_steps < settings.steps:
         learner.update()
-        if learner.env_steps >= next_eval or learner.env_steps >= settings.steps:
-            next_eval += every
+        if tr.eval_due():
             rate = mon.advance(learner.env_steps)
             _, xe, ye = learner.tables()
             m = mon.evaluate(learner.env_steps, xe.cpu().numpy(), ye.cpu().numpy(), {
@@ -415,8 +394,7 @@ def run(cfg, game, out_dir):
             })
             mon.bar.set_postfix(loss=f"{learner.last_loss:.3g}", value=f"{learner.value_estimate:.4g}",
                                 nash_conv=f"{m['exact/nash_conv']:.3g}")
-        if learner.env_steps >= next_ckpt:
-            next_ckpt += ckpt_every
+        if tr.checkpoint_due():
             save()
     train_s = time.perf_counter() - t0
     save()
@@ -430,7 +408,7 @@ def run(cfg, game, out_dir):
         "train_s": train_s,
         "env_steps_per_s": learner.env_steps / max(train_s, 1e-9),
         "grad_steps_per_s": (learner.grad_steps - g0) / max(train_s, 1e-9),
-        "exact_value": exact.value,
+        "exact_value": tr.exact.value,
         "learned_estimate": learner.value_estimate,
         "variant": settings.variant,
         "history": mon.history[-20:],

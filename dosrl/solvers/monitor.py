@@ -119,3 +119,64 @@ class Monitor:
         self.bar.close()
         self.logger.experiment.flush()
         self.logger.experiment.close()
+
+
+def positive_int(scfg, key: str, default: int) -> int:
+    v = scfg.get(key, default)
+    if isinstance(v, bool) or int(v) != v or int(v) < 1:
+        from ..errors import ConfigError
+
+        raise ConfigError(f"solver.{key} = {v!r} must be an integer >= 1")
+    return int(v)
+
+
+class TrainingRun:
+    """The harness both learners share: the environment, resuming, the exact reference,
+    the monitor and the evaluation / checkpoint schedule (in env steps)."""
+
+    def __init__(self, cfg, game: SchedulingGame, out_dir: Path, solver: str, build, total_steps: int,
+                 eval_every: int, checkpoint_every: int):
+        from ..app import resolved_config, task_overrides
+        from ..envs import SchedulingGameEnv
+        from ..errors import ConfigError
+        from .exact import solve as exact_solve
+
+        scfg = cfg.solver
+        self.solver, self.game = solver, game
+        self.every = positive_int(scfg, "eval_every", eval_every)
+        self.ckpt_every = positive_int(scfg, "checkpoint_every", checkpoint_every)
+        device = str(cfg.get("device", "cpu"))
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
+        self.learner = build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1), device)
+        self.resumed = bool(scfg.get("resume"))
+        if self.resumed:
+            self.learner.load_state_dict(load_resume_state(scfg.resume, game, solver)["learner"])
+        self.exact = exact_solve(game)
+        self.mon = Monitor(out_dir, game, solver, total_steps, self.learner.env_steps,
+                           progress=bool(scfg.get("progress", True)))
+        self.mon.exact_value = self.exact.value
+        self.ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
+        self.config, self.overrides = resolved_config(cfg), task_overrides()
+        steps = self.learner.env_steps
+        self.next_eval = (steps // self.every + 1) * self.every
+        self.next_ckpt = (steps // self.ckpt_every + 1) * self.ckpt_every
+        self.total_steps = total_steps
+
+    def eval_due(self) -> bool:
+        steps = self.learner.env_steps
+        if steps >= self.next_eval or steps >= self.total_steps:
+            self.next_eval += self.every
+            return True
+        return False
+
+    def checkpoint_due(self) -> bool:
+        if self.learner.env_steps >= self.next_ckpt:
+            self.next_ckpt += self.ckpt_every
+            return True
+        return False
+
+    def save(self, learner_state: dict, x: np.ndarray, y: np.ndarray) -> None:
+        state = {"learner": learner_state, "game": game_fingerprint(self.game)}
+        self.mon.save(self.ckpt_path, solver=self.solver, game=self.game, x=x, y=y, value=self.learner.value_estimate,
+                      cfg=self.config, state=state, overrides=self.overrides)

@@ -26,9 +26,8 @@ masks allow one action each, and ``V(N-1) = Q(N-1, forced)``.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -214,53 +213,35 @@ class NashQ:
 # solver=nash_q for python -m dosrl
 
 
-def run(cfg, game, out_dir) -> tuple["Solution", dict]:
+def run(cfg, game, out_dir):
     """Train Nash-Q on ``game`` (seen only through its environment), log, checkpoint, return."""
-    from ..app import resolved_config, task_overrides
-    from ..envs import SchedulingGameEnv
-    from .exact import Solution, solve as exact_solve
-    from .monitor import Monitor, game_fingerprint, load_resume_state
+    from .exact import Solution
+    from .monitor import TrainingRun
 
-    scfg = cfg.solver
-    settings = NashQSettings.from_config(scfg, game)
-    every = _positive_int(scfg, "eval_every", 10_000_000)
-    ckpt_every = _positive_int(scfg, "checkpoint_every", 100_000_000)
-    device = str(cfg.get("device", "cpu"))
-    env = SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1)
-    learner = NashQ(env, settings, device=device)
-    if scfg.get("resume"):
-        learner.load_state_dict(load_resume_state(scfg.resume, game, "nash_q")["learner"])
-    exact = exact_solve(game)
-    mon = Monitor(out_dir, game, "nash_q", settings.steps, learner.env_steps, progress=bool(scfg.get("progress", True)))
-    mon.exact_value = exact.value
-    ckpt_path = out_dir / str(cfg.get("checkpoint_name", "policy.pt"))
-    config, overrides = resolved_config(cfg), task_overrides()
+    settings = NashQSettings.from_config(cfg.solver, game)
+    tr = TrainingRun(cfg, game, out_dir, "nash_q", lambda env, dev: NashQ(env, settings, device=dev),
+                     settings.steps, eval_every=10_000_000, checkpoint_every=100_000_000)
+    learner, mon = tr.learner, tr.mon
 
     def save():
-        state = {"learner": learner.state_dict(), "game": game_fingerprint(game)}
-        mon.save(ckpt_path, solver="nash_q", game=game, x=learner.x.cpu().numpy(), y=learner.y.cpu().numpy(),
-                 value=learner.value_estimate, cfg=config, state=state, overrides=overrides)
+        tr.save(learner.state_dict(), learner.x.cpu().numpy(), learner.y.cpu().numpy())
 
     t_train = time.perf_counter()
-    next_eval = (learner.env_steps // every + 1) * every
-    next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
     rate = 0.0
     while learner.env_steps < settings.steps:
         learner.update()
-        if learner.env_steps >= next_eval or learner.env_steps >= settings.steps:
-            next_eval += every
+        if tr.eval_due():
             rate = mon.advance(learner.env_steps)
-            beta_scale = float((learner.counts.clamp(min=1.0).pow(-settings.omega)).median())
+            Q = learner.Q.view(learner.shape)
             m = mon.evaluate(learner.env_steps, learner.x.cpu().numpy(), learner.y.cpu().numpy(), {
                 "train/value_estimate": learner.value_estimate,
                 "train/epsilon": learner.epsilon(),
-                "train/step_size_median": beta_scale,
+                "train/step_size_median": float(learner.counts.clamp(min=1.0).pow(-settings.omega).median()),
                 "train/env_steps_per_s": rate,
             })
-            mon.image("q/controller_idle_minus_transmit", (learner.Q.view(learner.shape)[:, 0, :] - learner.Q.view(learner.shape)[:, -1, :]).cpu().numpy().T, learner.env_steps)
+            mon.image("q/controller_idle_minus_transmit", (Q[:, 0, :] - Q[:, -1, :]).cpu().numpy().T, learner.env_steps)
             mon.bar.set_postfix(value=f"{learner.value_estimate:.4g}", nash_conv=f"{m['exact/nash_conv']:.3g}")
-        if learner.env_steps >= next_ckpt:
-            next_ckpt += ckpt_every
+        if tr.checkpoint_due():
             save()
     train_s = time.perf_counter() - t_train
     save()
@@ -270,21 +251,14 @@ def run(cfg, game, out_dir) -> tuple["Solution", dict]:
     extra = {
         "env_steps": learner.env_steps,
         "train_s": train_s,
-        "env_steps_per_s": learner.env_steps / max(train_s, 1e-9) if not scfg.get("resume") else rate,
-        "exact_value": exact.value,
+        "env_steps_per_s": rate if tr.resumed else learner.env_steps / max(train_s, 1e-9),
+        "exact_value": tr.exact.value,
         "learned_estimate": learner.value_estimate,
         "learning_objective": settings.objective,
         "history": mon.history[-20:],
         "_checkpoint_written": True,
     }
     return sol, extra
-
-
-def _positive_int(scfg, key, default):
-    v = scfg.get(key, default)
-    if isinstance(v, bool) or int(v) != v or int(v) < 1:
-        raise ConfigError(f"solver.{key} = {v!r} must be an integer >= 1")
-    return int(v)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,76 @@
+"""Minimax-DQN against the exact solver and tabular Nash-Q (issue: neural minimax-Q).
+
+Targets: paper system, N = 50, lam_a in {0.4, 0.6}: NashConv <= 1% of the exact value; the
+large-N setting (system=integrator game=lossy game.N=5000): NashConv <= 2% within 10 minutes on
+2 CPU cores, with tabular Nash-Q under the same wall-clock budget shown to be worse. Prints
+env-steps/s and gradient-steps/s, and says which targets are missed.
+
+    python benchmarks/bench_minimax_dqn.py                          # the issue's budgets (~25 min)
+    python benchmarks/bench_minimax_dqn.py --paper-s 60 --large-s 150   # shorter budgets
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import torch
+
+from dosrl.app import build, compose
+from dosrl.envs import SchedulingGameEnv
+from dosrl.evaluate import nash_conv
+from dosrl.solvers.exact import solve
+from dosrl.solvers.minimax_dqn import DQNSettings, MinimaxDQN
+from dosrl.solvers.nash_q import NashQ, NashQSettings
+
+
+def game_of(overrides):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build(compose(overrides))[1]
+
+
+def run_for(learner, seconds: float):
+    t0 = time.perf_counter()
+    g0 = getattr(learner, "grad_steps", 0)
+    while time.perf_counter() - t0 < seconds:
+        learner.update()
+    dt = time.perf_counter() - t0
+    return dt, learner.env_steps / dt, (getattr(learner, "grad_steps", 0) - g0) / dt
+
+
+def dqn_report(game, seconds, settings: DQNSettings, label: str, target: float) -> float:
+    ex = solve(game)
+    learner = MinimaxDQN(SchedulingGameEnv(game, seed=1), settings)
+    dt, env_rate, grad_rate = run_for(learner, seconds)
+    _, x, y = learner.tables()
+    rel = nash_conv(game, x.numpy(), y.numpy())["nash_conv"] / ex.value
+    print(f"  {label:34s} minimax-DQN NashConv/J~ = {rel:9.4f} (target {target:.2f})"
+          f"{'' if rel <= target else '  <- missed'}; {learner.env_steps:.3g} env steps in {dt:.0f} s: "
+          f"{env_rate:.3g} env-steps/s, {grad_rate:.3g} grad-steps/s")
+    return rel
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--paper-s", type=float, default=120.0, help="wall-clock budget per paper-game run")
+    ap.add_argument("--large-s", type=float, default=600.0, help="wall-clock budget per learner at N = 5000")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    long = dict(steps=10**12, eps_decay_steps=20_000_000)  # the wall-clock budget decides
+    print(f"paper system, N = 50 ({args.paper_s:.0f} s each):")
+    for lam in (0.4, 0.6):
+        dqn_report(game_of([f"game.lam_a={lam}"]), args.paper_s, DQNSettings(**long), f"lam_a = {lam}", 0.01)
+    print(f"large N: system=integrator game=lossy game.N=5000 ({args.large_s:.0f} s per learner):")
+    g = game_of(["system=integrator", "game=lossy", "game.N=5000"])
+    ex = solve(g)
+    dqn_report(g, args.large_s, DQNSettings(**long), "N = 5000", 0.02)
+    nq = NashQ(SchedulingGameEnv(g, seed=1), NashQSettings(steps=10**12, eps_decay_steps=10**9, reset_prob=0.1))
+    dt, env_rate, _ = run_for(nq, args.large_s)
+    rel = nash_conv(g, nq.x.numpy(), nq.y.numpy())["nash_conv"] / ex.value
+    print(f"  {'N = 5000':34s} tabular Nash-Q NashConv/J~ = {rel:9.4f}; {nq.env_steps:.3g} env steps in {dt:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
