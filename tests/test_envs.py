@@ -32,7 +32,7 @@ def test_check_env_specs_multilevel(three_system, cls):
 
 def test_hand_computed_transitions(paper_system):
     # lam = 1, lam_a = 0: arrival iff the controller transmits and the attacker does not.
-    g = make_game(paper_system, N=5, lam=1.0, lam_a=0.0, c_s=7.0, c_a=3.0, objective="discounted", eta=0.9)
+    g = quiet_game(paper_system, N=5, lam=1.0, lam_a=0.0, c_s=7.0, c_a=3.0, objective="discounted", eta=0.9)
     env = SchedulingGameEnv(g, batch_size=(1,))
     td = env.reset()
     c = g.state_cost
