@@ -48,7 +48,7 @@ from torchrl.objectives.utils import SoftUpdate
 
 from .. import matrix_game
 from ..errors import ConfigError
-from .nash_q import _forced_from_masks, stage_solve
+from .nash_q import _forced_from_masks, sample_actions, stage_solve
 
 __all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "run", "features"]
 
@@ -281,13 +281,6 @@ class MinimaxDQN:
         s = self.settings
         return s.eps_start + min(1.0, self.env_steps / s.eps_decay_steps) * (s.eps_end - s.eps_start)
 
-    def _act(self, probs, tau, eps):
-        k = probs.shape[1]
-        u = torch.rand(2, tau.shape[0], generator=self.gen, device=self.device, dtype=torch.float64)
-        greedy = (u[0].unsqueeze(-1) > probs.cumsum(-1)[:, :-1][tau]).sum(-1)
-        uniform = (u[1] / max(eps, 1e-300) * k).long().clamp_(max=k - 1)
-        return torch.where(u[1] < eps, uniform, greedy)
-
     # -- one iteration: every environment steps once, then gradient steps ------------------------
     def update(self) -> None:
         s = self.settings
@@ -295,7 +288,7 @@ class MinimaxDQN:
             self.refresh()
         eps = self.epsilon()
         tau = self.tau
-        a_c, a_a = self._act(self.x, tau, eps), self._act(self.y, tau, eps)
+        a_c, a_a = sample_actions(self.x, tau, eps, self.gen), sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         self.buffer.extend(TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next},
                                       batch_size=tau.shape))

@@ -107,10 +107,6 @@ class Monitor:
         norm = (m - lo) / (hi - lo) if hi > lo else np.zeros_like(m)
         self.logger.experiment.add_image(tag, torch.as_tensor(norm[None]), step)
 
-    def save(self, path: Path, *, solver: str, game: SchedulingGame, x, y, value, cfg, state, overrides) -> Path:
-        return save_checkpoint(path, solver=solver, signature=game.signature(), controller=x, attacker=y,
-                               value=value, objective="average", config=cfg, state=state, overrides=overrides)
-
     @property
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -177,6 +173,6 @@ class TrainingRun:
         return False
 
     def save(self, learner_state: dict, x: np.ndarray, y: np.ndarray) -> None:
-        state = {"learner": learner_state, "game": game_fingerprint(self.game)}
-        self.mon.save(self.ckpt_path, solver=self.solver, game=self.game, x=x, y=y, value=self.learner.value_estimate,
-                      cfg=self.config, state=state, overrides=self.overrides)
+        save_checkpoint(self.ckpt_path, solver=self.solver, signature=self.game.signature(), controller=x, attacker=y,
+                        value=self.learner.value_estimate, objective="average", config=self.config,
+                        state={"learner": learner_state, "game": game_fingerprint(self.game)}, overrides=self.overrides)

@@ -94,6 +94,29 @@ def stage_solve(Q: torch.Tensor, forced: tuple[int, int] | None) -> tuple[torch.
     return V, x, y
 
 
+def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps: float, gen: torch.Generator) -> torch.Tensor:
+    """Sample from the per-state strategy ``probs[tau]``; with probability ``eps`` a uniform action."""
+    k = probs.shape[1]
+    u = torch.rand(2, tau.shape[0], generator=gen, device=tau.device, dtype=torch.float64)
+    greedy = (u[0].unsqueeze(-1) > probs.cumsum(-1)[:, :-1][tau]).sum(-1)
+    if eps <= 0:
+        return greedy
+    # given u < eps, u / eps is again uniform: one draw gives the coin and the action
+    uniform = (u[1] / eps * k).long().clamp_(max=k - 1)
+    return torch.where(u[1] < eps, uniform, greedy)
+
+
+def averaged_update(values: torch.Tensor, counts: torch.Tensor, idx: torch.Tensor, target: torch.Tensor,
+                    omega: float) -> torch.Tensor:
+    """Apply a batch of targets to a table: per entry, the batch mean with one step that compounds
+    the ``k`` sample steps ``1/(n+1)^omega .. 1/(n+k)^omega``; ``counts`` is advanced in place."""
+    k = torch.bincount(idx, minlength=values.numel()).to(torch.float64)
+    total = torch.zeros_like(values).index_add_(0, idx, target)
+    beta = 1.0 - torch.exp(-k * (counts + 0.5 * (k + 1.0)).pow(-omega))
+    counts += k
+    return torch.where(k > 0, values + beta * (total / k.clamp(min=1.0) - values), values)
+
+
 def _forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | None:
     full_c, full_a = mc.all(-1), ma.all(-1)
     if bool(full_c.all() and full_a.all()):
@@ -138,25 +161,14 @@ class NashQ:
         frac = min(1.0, self.env_steps / s.eps_decay_steps)
         return s.eps_start + frac * (s.eps_end - s.eps_start)
 
-    def _act(self, probs: torch.Tensor, tau: torch.Tensor, eps: float) -> torch.Tensor:
-        """Sample from the stage strategy; with probability ``eps`` a uniform action instead."""
-        k = probs.shape[1]
-        u = torch.rand(2, tau.shape[0], generator=self.gen, device=self.device, dtype=torch.float64)
-        greedy = (u[0].unsqueeze(-1) > probs.cumsum(-1)[:, :-1][tau]).sum(-1)
-        if eps <= 0:
-            return greedy
-        # given u < eps, u / eps is again uniform: one draw gives the coin and the action
-        uniform = (u[1] / eps * k).long().clamp_(max=k - 1)
-        return torch.where(u[1] < eps, uniform, greedy)
-
     # -- one vectorised iteration ----------------------------------------------------------------
     def update(self) -> None:
         s = self.settings
         N, m, n = self.shape
         eps = self.epsilon()
         tau = self.tau
-        a_c = self._act(self.x, tau, eps)
-        a_a = self._act(self.y, tau, eps)
+        a_c = sample_actions(self.x, tau, eps, self.gen)
+        a_a = sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         if s.objective == "average":
             target = cost + self.V[tau_next] - self.V[0]
@@ -164,15 +176,7 @@ class NashQ:
             target = cost + s.eta * self.V[tau_next] - self.V[0]
         else:
             target = (1.0 - s.eta) * cost + s.eta * self.V[tau_next]
-        idx = (tau * m + a_c) * n + a_a
-        k = torch.bincount(idx, minlength=self.Q.numel()).to(torch.float64)
-        total = torch.zeros_like(self.Q).index_add_(0, idx, target)
-        seen = k > 0
-        mean = total / k.clamp(min=1.0)
-        # k samples with step sizes 1/(n+1)^w ... 1/(n+k)^w compound to about this one step
-        beta = 1.0 - torch.exp(-k * (self.counts + 0.5 * (k + 1.0)).pow(-s.omega))
-        self.Q = torch.where(seen, self.Q + beta * (mean - self.Q), self.Q)
-        self.counts += k
+        self.Q = averaged_update(self.Q, self.counts, (tau * m + a_c) * n + a_a, target, s.omega)
         if s.reset_prob > 0:
             u = torch.rand(tau_next.shape, generator=self.gen, device=self.device, dtype=torch.float64)
             fresh = torch.randint(0, N, tau_next.shape, generator=self.gen, device=self.device)
@@ -304,13 +308,7 @@ class QLearningAttacker:
         a_a = torch.where(u[1] < eps, (u[1] / max(eps, 1e-300) * self.n).long().clamp_(max=self.n - 1), greedy[self.tau])
         tau_next, cost, _, a_a = self.sampler.step(self.tau, a_c, a_a)
         target = cost + V[tau_next] - V[0]
-        idx = self.tau * self.n + a_a
-        k = torch.bincount(idx, minlength=self.counts.numel()).to(torch.float64)
-        total = torch.zeros_like(self.counts).index_add_(0, idx, target)
-        beta = 1.0 - torch.exp(-k * (self.counts + 0.5 * (k + 1.0)).pow(-s.omega))
-        Qf = self.Q.view(-1)
-        self.Q = torch.where(k > 0, Qf + beta * (total / k.clamp(min=1.0) - Qf), Qf).view(self.N, self.n)
-        self.counts += k
+        self.Q = averaged_update(self.Q.view(-1), self.counts, self.tau * self.n + a_a, target, s.omega).view(self.N, self.n)
         if s.reset_prob > 0:
             fresh = torch.randint(0, self.N, (B,), generator=self.gen, device=self.device)
             tau_next = torch.where(u[2] < s.reset_prob, fresh, tau_next)
