@@ -119,16 +119,6 @@ class SchedulingGame:
             raise ConfigError(f"game.N = {N} is too large: the finite-horizon cost table overflows float64")
         return C
 
-    def tensors(self, device="cpu", dtype=torch.float64) -> dict[str, torch.Tensor]:
-        to = dict(device=device, dtype=dtype)
-        return {
-            "success": torch.as_tensor(self.success, **to),
-            "action_cost": torch.as_tensor(self.action_cost, **to),
-            "state_cost": torch.as_tensor(self.state_cost, **to),
-            "stage_cost": torch.as_tensor(self.stage_cost(), **to),
-            "next_state": torch.as_tensor(self.next_state, device=device),
-        }
-
 
 def _vector(name, value, length=None) -> np.ndarray:
     try:
