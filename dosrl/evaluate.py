@@ -103,6 +103,7 @@ class PairEvaluation:
     p_transmit: float
     p_attack: float
     arrival: np.ndarray  # q_s
+    stage_cost: np.ndarray  # r_s, the expected stage cost from state s
 
 
 def evaluate_pair(game: SchedulingGame, x: np.ndarray, y: np.ndarray, eta: float | None = None) -> PairEvaluation:
@@ -119,6 +120,7 @@ def evaluate_pair(game: SchedulingGame, x: np.ndarray, y: np.ndarray, eta: float
         p_transmit=float(mu @ (1.0 - x[:, 0])),
         p_attack=float(mu @ (1.0 - y[:, 0])),
         arrival=q,
+        stage_cost=r,
     )
 
 
@@ -290,25 +292,27 @@ def finite_rates(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> tuple[fl
     return float(p_t / K), float(p_a / K)
 
 
-def rare_state_share(game: SchedulingGame, x: np.ndarray, y: np.ndarray, T: int, visits: float = 30.0) -> float:
+def rare_state_share(game: SchedulingGame, x: np.ndarray, y: np.ndarray, T: int, visits: float = 30.0,
+                     ev: PairEvaluation | None = None) -> float:
     """Share of ``|J~|`` contributed by states expected to be visited fewer than ``visits``
     times in ``T`` steps. Costs grow like ``rho(A)^(2 tau)``: when this share is large a
     simulation of length ``T`` cannot see the states its average depends on, and its batch-means
-    standard error understates the error (the estimate is biased low in practice)."""
-    ev = evaluate_pair(game, x, y, eta=1.0)
-    r, _ = _pair_chain(game, x, y)
-    contrib = np.abs(ev.stationary * r)
+    standard error understates the error (the estimate is biased low in practice). ``ev``: the
+    pair's average-cost evaluation, if already computed."""
+    ev = evaluate_pair(game, x, y, eta=1.0) if ev is None else ev
+    contrib = np.abs(ev.stationary * ev.stage_cost)
     rare = ev.stationary * T < visits
     return float(contrib[rare].sum() / max(contrib.sum(), 1e-300))
 
 
-def untruncated_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray, max_extra: int = 20000) -> float:
+def untruncated_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray, max_extra: int = 20000,
+                      ev: PairEvaluation | None = None) -> float:
     """Average cost of the pair in the *untruncated* game, the last state's play extended to all
     ``tau >= N - 1``: what the closed loop (whose holding time is not capped) actually pays.
     ``inf`` when the tail diverges (``(1 - q_{N-1}) rho(A)^2 >= 1``)."""
     from .system import cost_table
 
-    ev = evaluate_pair(game, x, y, eta=1.0)
+    ev = evaluate_pair(game, x, y, eta=1.0) if ev is None else ev
     q = float(ev.arrival[-1])
     if q <= 0.0:
         return float("inf")
@@ -328,7 +332,7 @@ def untruncated_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray, max_ex
     if weights[-1] * tail[-1] > 1e-12 * abs(weights[:-1] @ tail[:-1]):
         return float("inf")  # not summable within max_extra steps: the tail diverges
     r_tail = acost + q * c[0] + fail * float(weights @ tail)
-    r, _ = _pair_chain(game, x, y)
+    r = ev.stage_cost
     # the mass at the aggregated state is spread geometrically over tau >= N-1; the stage cost
     # there is the tail's mean
     return float(ev.stationary[:-1] @ r[:-1] + ev.stationary[-1] * r_tail)
@@ -348,16 +352,15 @@ def _model_overrides(overrides: list[str]) -> list[str]:
     return keep
 
 
-def _policies_for(cfg, game):
-    """(controller, attacker, source) from ``checkpoint=`` or ``policy=``."""
-    from .checkpoint import check_signature, load_checkpoint
+def _policies_for(cfg, game, data: dict | None):
+    """(controller, attacker, source) from the loaded ``checkpoint=`` (``data``) or ``policy=``."""
+    from .checkpoint import check_signature
     from .policies import random_policy, threshold_policy
 
     pol = cfg.get("policy")
     if cfg.get("checkpoint") and pol:
         raise ConfigError("give either checkpoint=PATH or policy=threshold|random, not both")
-    if cfg.get("checkpoint"):
-        data = load_checkpoint(cfg.checkpoint)
+    if data is not None:
         check_signature(data, game, f"checkpoint {cfg.checkpoint}")
         x, y = data["controller"].numpy(), data["attacker"].numpy()
         if x.ndim != 2:
@@ -381,14 +384,15 @@ def evaluate_command(cfg) -> dict:
     from .checkpoint import load_checkpoint
 
     ev_cfg = cfg.eval
-    if cfg.get("checkpoint"):
+    data = load_checkpoint(cfg.checkpoint) if cfg.get("checkpoint") else None
+    if data is not None:
         # The checkpoint's own game, with this command line's system/game overrides on top.
-        saved = load_checkpoint(cfg.checkpoint).get("overrides") or []
+        saved = data.get("overrides") or []
         model_cfg = app.compose(_model_overrides(saved) + _model_overrides(app.task_overrides()))
         system, game = app.build(model_cfg)
     else:
         system, game = app.build(cfg)
-    x, y, source = _policies_for(cfg, game)
+    x, y, source = _policies_for(cfg, game, data)
     mode = str(ev_cfg.attacker)
     nash = None
     if mode == "policy":

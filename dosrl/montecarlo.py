@@ -273,8 +273,8 @@ def monte_carlo(
     avg = float(means.mean())
     stderr = float(means.std(unbiased=True) / math.sqrt(batch)) if batch > 1 else float("nan")
     measured = steps * batch
-    rare = rare_state_share(game, controller, attacker, measured)
-    untrunc = untruncated_value(game, controller, attacker)
+    rare = rare_state_share(game, controller, attacker, measured, ev=exact)
+    untrunc = untruncated_value(game, controller, attacker, ev=exact)
     if env == "closed_loop":
         untrunc += game.system.lqg_constant
     if rare > 0.01:

@@ -355,7 +355,6 @@ class MinimaxDQN:
 
 def run(cfg, game, out_dir):
     """``solver=minimax_dqn`` for ``python -m dosrl``."""
-    from .exact import Solution
     from .monitor import TrainingRun
 
     settings = DQNSettings.from_config(cfg.solver, game)
@@ -393,18 +392,5 @@ def run(cfg, game, out_dir):
     save()
     mon.close()
     _, x, y = learner.tables()
-    x, y = x.cpu().numpy(), y.cpu().numpy()
-    sol = Solution(objective="average", value=learner.value_estimate, controller=x, attacker=y, solve_s=train_s)
-    extra = {
-        "env_steps": learner.env_steps,
-        "grad_steps": learner.grad_steps,
-        "train_s": train_s,
-        "env_steps_per_s": learner.env_steps / max(train_s, 1e-9),
-        "grad_steps_per_s": (learner.grad_steps - g0) / max(train_s, 1e-9),
-        "exact_value": tr.exact.value,
-        "learned_estimate": learner.value_estimate,
-        "variant": settings.variant,
-        "history": mon.history[-20:],
-        "_checkpoint_written": True,
-    }
-    return sol, extra
+    return tr.result(x.cpu().numpy(), y.cpu().numpy(), train_s, grad_steps=learner.grad_steps,
+                     grad_steps_per_s=(learner.grad_steps - g0) / max(train_s, 1e-9), variant=settings.variant)

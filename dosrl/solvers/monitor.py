@@ -145,8 +145,7 @@ class TrainingRun:
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
         self.learner = build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1), device)
-        self.resumed = bool(scfg.get("resume"))
-        if self.resumed:
+        if scfg.get("resume"):
             self.learner.load_state_dict(load_resume_state(scfg.resume, game, solver)["learner"])
         self.exact = exact_solve(game)
         self.mon = Monitor(out_dir, game, solver, total_steps, self.learner.env_steps,
@@ -154,7 +153,7 @@ class TrainingRun:
         self.mon.exact_value = self.exact.value
         self.ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
         self.config, self.overrides = resolved_config(cfg), task_overrides()
-        steps = self.learner.env_steps
+        steps = self.start_steps = self.learner.env_steps
         self.next_eval = (steps // self.every + 1) * self.every
         self.next_ckpt = (steps // self.ckpt_every + 1) * self.ckpt_every
         self.total_steps = total_steps
@@ -171,6 +170,24 @@ class TrainingRun:
             self.next_ckpt += self.ckpt_every
             return True
         return False
+
+    def result(self, x: np.ndarray, y: np.ndarray, train_s: float, **specific):
+        """The learned pair as a ``Solution`` and the summary fields every learner reports."""
+        from .exact import Solution
+
+        learner = self.learner
+        sol = Solution(objective="average", value=learner.value_estimate, controller=x, attacker=y, solve_s=train_s)
+        extra = {
+            "env_steps": learner.env_steps,
+            "train_s": train_s,
+            "env_steps_per_s": (learner.env_steps - self.start_steps) / max(train_s, 1e-9),  # this run's own
+            "exact_value": self.exact.value,
+            "learned_estimate": learner.value_estimate,
+            **specific,
+            "history": self.mon.history[-20:],
+            "_checkpoint_written": True,
+        }
+        return sol, extra
 
     def save(self, learner_state: dict, x: np.ndarray, y: np.ndarray) -> None:
         save_checkpoint(self.ckpt_path, solver=self.solver, signature=self.game.signature(), controller=x, attacker=y,

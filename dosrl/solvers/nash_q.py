@@ -219,7 +219,6 @@ class NashQ:
 
 def run(cfg, game, out_dir):
     """Train Nash-Q on ``game`` (seen only through its environment), log, checkpoint, return."""
-    from .exact import Solution
     from .monitor import TrainingRun
 
     settings = NashQSettings.from_config(cfg.solver, game)
@@ -231,7 +230,6 @@ def run(cfg, game, out_dir):
         tr.save(learner.state_dict(), learner.x.cpu().numpy(), learner.y.cpu().numpy())
 
     t_train = time.perf_counter()
-    rate = 0.0
     while learner.env_steps < settings.steps:
         learner.update()
         if tr.eval_due():
@@ -250,19 +248,7 @@ def run(cfg, game, out_dir):
     train_s = time.perf_counter() - t_train
     save()
     mon.close()
-    x, y = learner.x.cpu().numpy(), learner.y.cpu().numpy()
-    sol = Solution(objective="average", value=learner.value_estimate, controller=x, attacker=y, solve_s=train_s)
-    extra = {
-        "env_steps": learner.env_steps,
-        "train_s": train_s,
-        "env_steps_per_s": rate if tr.resumed else learner.env_steps / max(train_s, 1e-9),
-        "exact_value": tr.exact.value,
-        "learned_estimate": learner.value_estimate,
-        "learning_objective": settings.objective,
-        "history": mon.history[-20:],
-        "_checkpoint_written": True,
-    }
-    return sol, extra
+    return tr.result(learner.x.cpu().numpy(), learner.y.cpu().numpy(), train_s, learning_objective=settings.objective)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -320,37 +306,28 @@ def adaptive_attacker_run(cfg, system, game, controller: np.ndarray, source: str
     """``eval.attacker=q_learning``: the controller's policy against an attacker that learns."""
     from .. import app
     from ..envs import SchedulingGameEnv
-    from ..evaluate import best_response, evaluate_pair, format_eval
-    from ..montecarlo import monte_carlo
+    from ..evaluate import best_response, format_eval, mc_report
 
     ev_cfg = cfg.eval
+    device = str(cfg.get("device", "cpu"))
     qcfg = ev_cfg.get("q_learning") or {}
     settings = NashQSettings(**{k: qcfg[k] for k in qcfg if k in NashQSettings.__dataclass_fields__}).validate()
-    env = SchedulingGameEnv(game, device=str(cfg.get("device", "cpu")), seed=int(ev_cfg.seed) + 7)
-    learner = QLearningAttacker(env, controller, settings, device=str(cfg.get("device", "cpu")))
+    env = SchedulingGameEnv(game, device=device, seed=int(ev_cfg.seed) + 7)
+    learner = QLearningAttacker(env, controller, settings, device=device)
     t0 = time.perf_counter()
     while learner.env_steps < settings.steps:
         learner.update()
     learn_s = time.perf_counter() - t0
     y = learner.policy()
-    res = monte_carlo(game, controller, y, env=str(ev_cfg.env), T=ev_cfg.T, batch=ev_cfg.batch,
-                      seed=int(ev_cfg.seed), burn_in=ev_cfg.get("burn_in"), method=str(ev_cfg.get("method", "fused")))
+    out = mc_report(game, controller, y, ev_cfg, source + ", attacker: Q-learning", None, device=device,
+                    attacker="q_learning")
     br_value, _ = best_response(game, controller, "attacker", eta=1.0)
-    out = res.as_dict()
-    learned_value = evaluate_pair(game, controller, y, eta=1.0).value
+    learned_value = out["exact_value"]  # the controller against the attacker's learned policy
     out.update({
-        "nash_conv": None,
-        "attacker": "q_learning",
-        "policy": source + ", attacker: Q-learning",
-        "T": int(ev_cfg.T),
-        "seed": int(ev_cfg.seed),
-        "N": game.N,
-        "exact_value": learned_value,
         "best_response_value": br_value,
         "attacker_shortfall": (br_value - learned_value) / abs(br_value),
         "q_learning_steps": learner.env_steps,
         "q_learning_s": learn_s,
-        "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
     })
     app.write_outputs(app.run_dir(), out, "eval.json")
     print(format_eval(out), flush=True)
