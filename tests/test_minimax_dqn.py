@@ -1,19 +1,23 @@
 """Minimax-DQN: short training on a small game, the target computation, checkpoints, settings."""
 
 import json
+import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 
+from dosrl import matrix_game
 from dosrl.envs import SchedulingGameEnv
 from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
 from dosrl.game import make_game
-from dosrl.solvers.minimax_dqn import DQNSettings, MinimaxDQN
+from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN
+from dosrl.solvers.nash_q import stage_solve
 
 from .test_cli import run_dosrl
 
-SMALL = dict(steps=1_000_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048, buffer_size=200_000, seed=0)
+SMALL = dict(steps=1_500_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048, buffer_size=1_000_000, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -35,34 +39,119 @@ def test_short_training_reaches_the_equilibrium_of_an_easy_game(easy_game):
     assert nc <= 0.01 * 486.96  # stated: NashConv within 1% of the exact value (486.96)
 
 
-def test_stage_matrix_and_targets_on_a_hand_made_batch(easy_game):
+def test_stage_matrix_of_the_network(easy_game):
     learner = MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL))
     loss = learner.loss
-    bias = torch.tensor([3.0, 1.0, 2.0, 5.0])  # the matrix [[3, 1], [2, 5]]: mixed, value 13/5
+    bias = torch.tensor([3.0, 1.0, 2.0, 5.0])  # the matrix [[3, 1], [2, 5]]
     with torch.no_grad():
-        for p in loss.value_network_params.values(True, True):
-            p.zero_()
         for p in loss.target_value_network_params.values(True, True):
             p.zero_()
         last_bias = [k for k in loss.target_value_network_params.keys(True, True) if k[-1] == "bias"][-1]
         loss.target_value_network_params.set(last_bias, bias.clone())
     B = loss.scale.B
-    loss.scale.mean.copy_(torch.arange(B, dtype=torch.float64) * 10.0)  # mu = 10 * bucket position
-    loss.scale.sq.copy_(loss.scale.mean**2 + 1.0)  # sigma = 1
-    loss.scale.seen.fill_(1.0)
-    tau_next = torch.tensor([1, 5, 11, 0])
-    mu = lambda t: float(loss.scale(torch.tensor([t]))[0][0])  # noqa: E731
-    Q = loss.matrices(torch.tensor([5]), target=True)[0]
-    torch.testing.assert_close(Q, mu(5) + bias.double().view(2, 2))
-    batch = {"tau_next": tau_next, "cost": torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)}
-    from tensordict import TensorDict
+    loss.scale.mean.copy_(torch.arange(B, dtype=torch.float64) * 10.0)
+    loss.scale.std.fill_(2.0)
+    mu = float(loss.scale(torch.tensor([5]))[0][0])
+    pos = math.log1p(5) / math.log(easy_game.N) * (B - 1)  # mu interpolates between buckets
+    assert mu == pytest.approx(10.0 * pos)
+    with torch.no_grad():
+        Q = loss.matrices(torch.tensor([5]), target=True)[0]
+    torch.testing.assert_close(Q, mu + 2.0 * bias.double().view(2, 2))
+    V, _, _ = stage_solve(Q.unsqueeze(0), None)
+    assert float(V[0]) == pytest.approx(mu + 2.0 * 13.0 / 5.0)  # the mixed value of [[3, 1], [2, 5]]
 
-    y = loss.targets(TensorDict(batch, batch_size=[4]))
-    value = 13.0 / 5.0  # the mixed value of [[3, 1], [2, 5]] with rows minimising
-    forced = 5.0  # at N-1 both are forced to (1, 1)
-    V = lambda t: mu(t) + (forced if t == easy_game.N - 1 else value)  # noqa: E731
-    expected = [c + V(t) - V(0) for c, t in zip([1.0, 2.0, 3.0, 4.0], tau_next.tolist())]
-    torch.testing.assert_close(y, torch.tensor(expected, dtype=torch.float64))
+
+def _hand_made_learner(game, trace_lambda):
+    """A learner whose buffer holds 5 hand-made steps of 2 environments in a 4-row ring (the first
+    row overwritten) and whose target tables are set by hand."""
+    s = DQNSettings(n_envs=2, buffer_size=8, batch_size=4, trace_lambda=trace_lambda, warmup_steps=10**9, seed=0)
+    learner = MinimaxDQN(SchedulingGameEnv(game), s)
+    g = torch.Generator().manual_seed(3)
+    N = game.N
+    learner.Qt = torch.rand(N, 2, 2, generator=g, dtype=torch.float64) * 100
+    learner.Vt = torch.rand(N, generator=g, dtype=torch.float64) * 100
+    learner.xt = torch.tensor([[0.3, 0.7]], dtype=torch.float64).repeat(N, 1)
+    learner.yt = torch.tensor([[0.6, 0.4]], dtype=torch.float64).repeat(N, 1)
+    rows = []
+    tau = torch.tensor([0, 3])
+    for t in range(5):
+        a_c, a_a = torch.tensor([t % 2, 1]), torch.tensor([1, (t + 1) % 2])
+        tau_next = torch.where(torch.tensor([t == 2, False]), torch.zeros_like(tau), tau + 1)
+        restart = torch.tensor([False, t == 1])
+        row = dict(tau=tau, a_c=a_c, a_a=a_a, cost=torch.tensor([1.0 + t, 10.0 * t], dtype=torch.float64),
+                   tau_next=tau_next, mu=torch.tensor([0.2, 0.5], dtype=torch.float64) + 0.1 * t,
+                   cont=(~restart).double(), target=torch.zeros(2, dtype=torch.float64))
+        rows.append(row)
+        learner.buffer.extend(TensorDict(row, batch_size=[2]).unsqueeze(-1))
+        learner.iteration += 1
+        tau = torch.where(restart, torch.tensor([0, 7]), tau_next)
+    return learner, rows[1:]  # the ring keeps the last 4 rows
+
+
+def _expected_targets(learner, rows, env):
+    """The Retrace(lambda) recursion of the module docstring, one environment, by hand."""
+    lam, Qt, Vt, xt, yt = learner.settings.trace_lambda, learner.Qt, learner.Vt, learner.xt, learner.yt
+    rho = learner.rho
+    out, G_next = [], None
+    for t in range(len(rows) - 1, -1, -1):
+        r = {k: v[env] for k, v in rows[t].items()}
+        G = float(r["cost"]) - rho + float(Vt[r["tau_next"]])
+        if G_next is not None and float(r["cont"]) > 0:
+            nxt = {k: v[env] for k, v in rows[t + 1].items()}
+            pi = float(xt[nxt["tau"], nxt["a_c"]] * yt[nxt["tau"], nxt["a_a"]])
+            kappa = lam * min(1.0, pi / float(nxt["mu"]))
+            G += kappa * (G_next - float(Qt[nxt["tau"], nxt["a_c"], nxt["a_a"]]))
+        out.append(G - (float(Vt[0]) - rho))
+        G_next = G
+    return out[::-1]
+
+
+@pytest.mark.parametrize("trace_lambda", [0.0, 0.9])
+def test_retrace_targets_on_a_hand_made_buffer(easy_game, trace_lambda):
+    learner, rows = _hand_made_learner(easy_game, trace_lambda)
+    learner.recompute_targets()
+    storage = learner.buffer.storage[:]
+    newest = (learner.iteration - 1) % 4
+    order = [(newest + 1 + i) % 4 for i in range(4)]  # oldest .. newest rows of the ring
+    for env in (0, 1):
+        got = [float(storage["target"][r, env]) for r in order]
+        assert got == pytest.approx(_expected_targets(learner, rows, env), rel=1e-12)
+    one_step = torch.stack([row["cost"] + learner.Vt[row["tau_next"]] - learner.Vt[0] for row in rows])
+    if trace_lambda == 0.0:  # one-step targets: the RVI target c + V'(s') - V'(0), whatever rho is
+        torch.testing.assert_close(storage["target"][order], one_step)
+    else:  # the traces reach past the restart-free, non-final steps
+        assert (storage["target"][order] - one_step).abs().max() > 1.0
+
+
+def test_rho_is_the_one_step_level_at_state_zero(easy_game):
+    learner, rows = _hand_made_learner(easy_game, 0.9)
+    learner.recompute_targets()
+    Qt, Vt = learner.Qt, learner.Vt
+    sums, counts = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
+    for row in rows:
+        for e in (0, 1):
+            if int(row["tau"][e]) == 0:
+                i, j = int(row["a_c"][e]), int(row["a_a"][e])
+                sums[i, j] += row["cost"][e] + Vt[row["tau_next"][e]]
+                counts[i, j] += 1
+    assert counts.sum() > 0
+    Q0 = (sums + RHO_PRIOR * (Qt[0] + Vt[0])) / (counts + RHO_PRIOR)
+    assert learner.rho == pytest.approx(float(matrix_game.solve(Q0.unsqueeze(0))[0][0] - Vt[0]), rel=1e-12)
+
+
+def test_cell_regression_has_the_gradient_of_least_squares_on_every_target(easy_game):
+    learner = train(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**{**SMALL, "steps": 150_000, "warmup_steps": 50_000}))
+    learner.recompute_targets()
+    data = learner.buffer.storage[:].reshape(-1)
+    params = list(learner.loss.value_network_params.values(True, True))
+
+    def grads(batch):
+        learner.optim.zero_grad()
+        learner.loss(batch)["loss"].backward()
+        return [p.grad.clone() for p in params]
+
+    for gc, gt in zip(grads(learner.cells), grads(data)):  # equal up to float32 rounding
+        assert float((gc - gt).norm()) <= 1e-3 * float(gt.norm())
 
 
 def test_checkpoint_round_trip_and_resume(easy_game):
@@ -82,6 +171,9 @@ def test_checkpoint_round_trip_and_resume(easy_game):
     (dict(lr=0.0), "solver.lr"), (dict(lr=-1e-3), "solver.lr"),
     (dict(batch_size=10_000, buffer_size=5_000), "solver.batch_size"),
     (dict(variant="triple"), "solver.variant"), (dict(n_envs=0), "solver.n_envs"),
+    (dict(regression="lasso"), "solver.regression"), (dict(trace_lambda=1.5), "solver.trace_lambda"),
+    (dict(policy_average=0.0), "solver.policy_average"), (dict(eps_alpha=-1.0), "solver.eps_alpha"),
+    (dict(n_envs=4096, buffer_size=4096, batch_size=1024), "solver.buffer_size"),
 ])
 def test_bad_settings_are_refused(kw, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

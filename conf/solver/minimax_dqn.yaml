@@ -1,26 +1,29 @@
-# Neural minimax-Q (minimax-DQN) built from TorchRL parts. Experimental: see the README's status.
+# Neural minimax-Q (minimax-DQN): fitted minimax-Q iteration with Retrace(lambda) targets, built
+# from TorchRL parts. See dosrl/solvers/minimax_dqn.py and the README's minimax-DQN section.
 name: minimax_dqn
 variant: average        # average (RVI) | discounted (relative form, eta) | double (online picks, target scores)
 eta: null               # discount for variant=discounted; null: game.eta
-steps: 20000000         # env steps (all parallel environments)
-n_envs: 2048
-buffer_size: 1000000
-batch_size: 4096
+steps: 50000000         # env steps (all parallel environments)
+n_envs: 1024
+buffer_size: 4194304    # transitions, stored time-major as [buffer_size // n_envs, n_envs]
+regression: cells       # cells: exact least squares on every stored target | minibatch: sampled transitions
+batch_size: 2048        # transitions per gradient step (regression=minibatch)
 updates_per_iter: 1     # gradient steps per batched environment step
+target_every: 30        # gradient steps per target update (one fitted minimax-Q iteration)
+trace_lambda: 0.95      # Retrace lambda of the targets; 0: one-step (RVI) targets
 lr: 0.001
-hidden: 128
+hidden: 64
 depth: 3
 fourier: 12             # Fourier features of log(1 + tau)
-tau_target: 0.01        # SoftUpdate rate of the target network
-eps_start: 0.3
-eps_end: 0.02
-eps_decay_steps: 10000000
-reset_prob: 0.05        # exploring restarts
+eps_start: 0.3          # exploration of the most exploring environment ...
+eps_end: 0.02           # ... decaying linearly to this ...
+eps_decay_steps: 20000000  # ... over this many env steps
+eps_alpha: 1.0          # environment i of E explores with eps^(1 + eps_alpha i / (E - 1)) (Ape-X)
+reset_prob: 0.01        # exploring restarts (they also cut the traces)
 buckets: 48             # log-spaced holding-time buckets of the target normalisation
-stats_rate: 0.01
 warmup_steps: 100000
-policy_every: 10
 grad_clip: 10.0
+policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage equilibria are the policy
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000

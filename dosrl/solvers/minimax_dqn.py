@@ -1,34 +1,46 @@
 """Neural minimax-Q (minimax-DQN) for long truncations of G^N, built from TorchRL parts.
 
 One network maps features of the holding time to the whole ``m x n`` stage matrix
-``Q(tau, ., .)``; the stage games of a *target* network at the next state, solved exactly by the
-batched matrix-game solver, give the targets (Minimax-DQN, Fan et al. 2020). Parts:
-``torchrl.modules.MLP`` in a ``TensorDictModule``, a ``torchrl.data`` replay buffer on
-``LazyTensorStorage``, a ``LossModule`` whose target parameters ``SoftUpdate`` tracks, and batched
-stepping of :class:`~dosrl.envs.SchedulingGameEnv` through its model-free sampler.
+``Q(tau, ., .)``. Learning is fitted minimax-Q iteration (Minimax-DQN, Fan et al. 2020): a
+*target* network is frozen for ``target_every`` gradient steps (``HardUpdate``), its stage games
+at every holding time ``0..N-1`` are solved exactly by the batched matrix-game solver, and the
+online network regresses on targets built from them. Parts: ``torchrl.modules.MLP`` in a
+``TensorDictModule``, a ``torchrl.data`` replay buffer on a time-major ``LazyTensorStorage``
+(``[time, env]``, so that trajectories can be followed), a ``LossModule`` holding the target
+parameters, and batched stepping of :class:`~dosrl.envs.SchedulingGameEnv` through its
+model-free sampler (no transition law is used anywhere).
 
-Variants (``solver.variant``):
+Targets (``solver.trace_lambda``). A one-step target propagates values by one step per target
+update, and the chains of a long truncation forget their past slowly (success probability ~0.01
+per step in ``game=lossy``), so one-step learning needs hundreds of target updates. The targets
+are therefore Retrace(lambda) returns (Munos et al. 2016) with the target network's stage
+equilibria as the target policy, recomputed over the whole buffer at every target update:
 
-* ``average`` — differential (RVI) targets ``c + V'(s') - V'(0)``; ``V(0)`` estimates ``J~``;
-* ``discounted`` — ``c + eta V'(s') - V'(0)``, the relative form of the discounted objective
-  (usable at ``eta = 1 - 1e-8``, see :mod:`dosrl.solvers.nash_q`);
-* ``double`` — average-cost targets where the online network picks the stage strategies at
-  ``s'`` and the target network scores them (double minimax-Q).
+    G_t = c_t - rho + eta [ V'(s_{t+1}) + kappa_{t+1} (G_{t+1} - Q'(s_{t+1}, a_{t+1})) ],
+    kappa = lambda min(1, pi(a|s) / mu(a|s)),   target_t = G_t - (V'(0) - rho),
+
+where ``mu`` is the behaviour probability of the played pair, ``kappa = 0`` across exploring
+restarts and at the newest transition, and ``V' = val Q'``. With ``lambda = 0`` this is the
+relative-value (RVI) target ``c + eta V'(s') - V'(0)`` of tabular Nash-Q. A multi-step return is
+``~1/(1-lambda)`` times as sensitive to the per-step offset ``rho`` as a one-step target, so
+``rho = V'(0)`` (RVI) would make the level unstable; ``rho`` is instead the one-step RVI level
+``val_a E[c + eta V'(s') | s = 0, a] - V'(0)``, estimated from the buffer's transitions out of
+``tau = 0`` (shrunk towards the target network where a cell has few samples). It does not depend
+on the level of ``V'`` (it is ``J~`` at the average-cost fixed point), and ``- (V'(0) - rho)``
+pins the level: ``V(0)`` estimates ``J~``.
+
+Variants (``solver.variant``): ``average`` (``eta = 1``), ``discounted`` (``eta < 1``; the
+relative form, whose ``V(0)`` is ``(1 - eta) V_eta(0) / (2 - eta)``, as in Nash-Q), ``double``
+(average cost; the online network picks the stage strategies, the previous target network scores
+them).
 
 Scale of costs: ``tr(M f^tau(Pbar))`` and with it ``Q`` span orders of magnitude over the
 holding times. The network predicts ``(Q - mu(tau)) / sigma(tau)``, where ``mu`` and ``sigma``
-are running means and standard deviations of the targets in log-spaced holding-time buckets,
-interpolated between buckets: a learned, model-free scale that keeps every state's targets of
-order one (a per-state form of PopArt's target normalisation, without its output preservation,
-which per-state statistics cannot have).
-
-Status (measured, see ``benchmarks/bench_minimax_dqn.py``): this learner reaches the exact
-equilibrium where the attacker is mostly silent (paper game, ``lam_a = 0.6``) but diverges in the
-mixing regime (``lam_a = 0.4``), where the targets span ``1e3..1e10`` over ``N = 50``: the
-statistics track the targets they normalise, a feedback of gain ~1 that lets the maximiser's
-bias compound. Normalising by the observed cost scale instead, a learned average cost ``rho``
-(differential Q-learning) and a separate level parameter were tried and were worse. The
-large-N targets of its issue are not met.
+are the mean and standard deviation of the buffer's targets in log-spaced holding-time buckets,
+interpolated between buckets, recomputed at every target update and frozen in between (a
+per-state form of PopArt's target normalisation). Freezing them with the targets matters:
+statistics that track the targets at every gradient step feed back into the values they
+normalise, and made the earlier soft-update learner diverge in the mixing regime.
 """
 
 from __future__ import annotations
@@ -44,15 +56,17 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP
 from torchrl.objectives import LossModule
-from torchrl.objectives.utils import SoftUpdate
+from torchrl.objectives.utils import HardUpdate
 
 from .. import matrix_game
 from ..errors import ConfigError
 from .nash_q import _forced_from_masks, sample_actions, stage_solve
 
-__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "run", "features"]
+__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "run", "features", "retrace_returns"]
 
 VARIANTS = ("average", "discounted", "double")
+REGRESSIONS = ("cells", "minibatch")
+RHO_PRIOR = 10.0  # pseudo-samples of the target network's Q'(0, a) in the estimate of rho
 
 
 @dataclass
@@ -61,50 +75,60 @@ class DQNSettings:
 
     variant: str = "average"
     eta: float = 1.0 - 1e-8
-    steps: int = 20_000_000  # env steps (all parallel environments)
-    n_envs: int = 2048
-    buffer_size: int = 1_000_000
-    batch_size: int = 4096
-    updates_per_iter: int = 1
+    steps: int = 50_000_000  # env steps (all parallel environments)
+    n_envs: int = 1024
+    buffer_size: int = 4_194_304  # transitions; the storage is [buffer_size // n_envs, n_envs]
+    regression: str = "cells"  # cells: exact least squares on every stored target | minibatch: sampled transitions
+    batch_size: int = 2048  # transitions per gradient step (regression=minibatch)
+    updates_per_iter: int = 1  # gradient steps per batched environment step
+    target_every: int = 30  # gradient steps per target update (one fitted minimax-Q iteration)
+    trace_lambda: float = 0.95  # Retrace lambda of the targets; 0 gives one-step (RVI) targets
     lr: float = 1e-3
-    hidden: int = 128
+    hidden: int = 64
     depth: int = 3
     fourier: int = 12  # Fourier features of log(1 + tau)
-    tau_target: float = 0.01  # SoftUpdate rate of the target network
-    eps_start: float = 0.3
-    eps_end: float = 0.02
-    eps_decay_steps: int = 10_000_000
-    reset_prob: float = 0.05
+    eps_start: float = 0.3  # exploration of the most exploring environment ...
+    eps_end: float = 0.02  # ... decaying linearly to this ...
+    eps_decay_steps: int = 20_000_000  # ... over this many env steps
+    eps_alpha: float = 1.0  # environment i of E explores with eps^(1 + eps_alpha i / (E - 1)) (Ape-X)
+    reset_prob: float = 0.01  # exploring restarts (they also cut the traces)
     buckets: int = 48
-    stats_rate: float = 0.01
     warmup_steps: int = 100_000
-    policy_every: int = 10  # iterations between refreshing the behaviour policy table
     grad_clip: float = 10.0
+    policy_average: float = 0.1  # Polyak rate, per target update, of the Q whose equilibria are the policy
     seed: int = 0
 
     def validate(self) -> "DQNSettings":
         if self.variant not in VARIANTS:
             raise ConfigError(f"solver.variant = {self.variant!r} is not one of {list(VARIANTS)}")
+        if self.regression not in REGRESSIONS:
+            raise ConfigError(f"solver.regression = {self.regression!r} is not one of {list(REGRESSIONS)}")
         if self.variant == "discounted" and not 0.0 < self.eta < 1.0:
             raise ConfigError(f"solver.eta = {self.eta} is outside the allowed range (0, 1)")
-        for name in ("steps", "n_envs", "buffer_size", "batch_size", "updates_per_iter", "hidden", "depth",
-                     "fourier", "eps_decay_steps", "buckets", "policy_every"):
+        for name in ("steps", "n_envs", "buffer_size", "batch_size", "updates_per_iter", "target_every", "hidden",
+                     "depth", "fourier", "eps_decay_steps", "buckets"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or int(v) < 1:
                 raise ConfigError(f"solver.{name} = {v!r} must be an integer >= 1")
             setattr(self, name, int(v))
+        if self.buckets < 2:
+            raise ConfigError(f"solver.buckets = {self.buckets} must be >= 2")
         if self.warmup_steps < 0:
             raise ConfigError(f"solver.warmup_steps = {self.warmup_steps} must be >= 0")
         if not self.lr > 0:
             raise ConfigError(f"solver.lr = {self.lr} must be positive")
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
-        for name in ("tau_target", "stats_rate"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ConfigError(f"solver.{name} = {getattr(self, name)} is outside the allowed range (0, 1]")
-        for name in ("eps_start", "eps_end", "reset_prob"):
+        if self.buffer_size < 2 * self.n_envs:
+            raise ConfigError(f"solver.buffer_size = {self.buffer_size} must hold at least two steps of all "
+                              f"solver.n_envs = {self.n_envs} environments (>= {2 * self.n_envs})")
+        if not 0.0 < self.policy_average <= 1.0:
+            raise ConfigError(f"solver.policy_average = {self.policy_average} is outside the allowed range (0, 1]")
+        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"solver.{name} = {getattr(self, name)} is outside the allowed range [0, 1]")
+        if not self.eps_alpha >= 0:
+            raise ConfigError(f"solver.eps_alpha = {self.eps_alpha} must be >= 0")
         if not self.grad_clip > 0:
             raise ConfigError(f"solver.grad_clip = {self.grad_clip} must be positive")
         return self
@@ -112,7 +136,7 @@ class DQNSettings:
     @classmethod
     def from_config(cls, scfg, game) -> "DQNSettings":
         kw = {k: scfg[k] for k in scfg if k in cls.__dataclass_fields__}
-        for k in ("lr", "tau_target", "stats_rate", "eta", "eps_start", "eps_end", "reset_prob", "grad_clip"):
+        for k in ("lr", "trace_lambda", "policy_average", "eta", "eps_start", "eps_end", "eps_alpha", "reset_prob", "grad_clip"):
             if k in kw and kw[k] is not None:
                 kw[k] = float(kw[k])
         if kw.get("eta") is None:
@@ -132,58 +156,63 @@ def features(tau: torch.Tensor, N: int, k: int) -> torch.Tensor:
 
 
 class BucketScale(nn.Module):
-    """Running mean and standard deviation of the targets in log-spaced holding-time buckets,
+    """Mean and standard deviation of the targets in log-spaced holding-time buckets,
     interpolated between buckets: ``Q = mu(tau) + sigma(tau) * net(tau)``."""
 
-    def __init__(self, N: int, buckets: int, rate: float):
+    def __init__(self, N: int, buckets: int):
         super().__init__()
-        self.N, self.B, self.rate = N, buckets, rate
+        self.N, self.B = N, buckets
         self.register_buffer("mean", torch.zeros(buckets, dtype=torch.float64))
-        self.register_buffer("sq", torch.ones(buckets, dtype=torch.float64))
-        self.register_buffer("seen", torch.zeros(buckets, dtype=torch.float64))
+        self.register_buffer("std", torch.ones(buckets, dtype=torch.float64))
 
     def _pos(self, tau: torch.Tensor) -> torch.Tensor:
-        return torch.log1p(tau.double()) / math.log(self.N) * (self.B - 1)
+        return torch.log1p(tau.double()) / math.log(max(self.N, 2)) * (self.B - 1)
 
-    def update(self, tau: torch.Tensor, target: torch.Tensor) -> None:
+    def fit(self, tau: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None) -> None:
+        """Set the (weighted) statistics of all targets; empty buckets borrow from the nearest
+        filled one below."""
         b = self._pos(tau).round().long().clamp_(0, self.B - 1)
-        cnt = torch.bincount(b, minlength=self.B).double()
-        s1 = torch.zeros(self.B, dtype=torch.float64, device=tau.device).index_add_(0, b, target)
-        s2 = torch.zeros(self.B, dtype=torch.float64, device=tau.device).index_add_(0, b, target * target)
-        has = cnt > 0
-        # cumulative averages until a bucket has seen 1/rate samples, exponential after
-        w = torch.where(has, torch.maximum(cnt / (self.seen + cnt), torch.full_like(cnt, self.rate)), torch.zeros_like(cnt))
-        self.mean.copy_(torch.where(has, (1 - w) * self.mean + w * s1 / cnt.clamp(min=1), self.mean))
-        self.sq.copy_(torch.where(has, (1 - w) * self.sq + w * s2 / cnt.clamp(min=1), self.sq))
-        self.seen += cnt
-        if not bool((self.seen > 0).all()):  # unseen buckets borrow from the nearest seen one below
-            idx = torch.arange(self.B, device=tau.device)
-            last = torch.where(self.seen > 0, idx, torch.zeros_like(idx)).cummax(0).values
-            self.mean.copy_(self.mean[last])
-            self.sq.copy_(self.sq[last])
+        w = torch.ones_like(target) if weight is None else weight.double()
+        zeros = torch.zeros(self.B, dtype=torch.float64, device=tau.device)
+        cnt = zeros.index_add(0, b, w)
+        mean = zeros.index_add(0, b, w * target) / cnt.clamp(min=1e-300)
+        var = zeros.index_add(0, b, w * (target - mean[b]) ** 2) / cnt.clamp(min=1e-300)
+        idx = torch.arange(self.B, device=tau.device)
+        last = torch.where(cnt > 0, idx, torch.zeros_like(idx)).cummax(0).values
+        self.mean.copy_(mean[last])
+        # a floor keeps sigma positive where a bucket's targets coincide
+        self.std.copy_(torch.maximum(var[last].sqrt(), 1e-3 * mean[last].abs() + 1e-6))
 
     def __call__(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pos = self._pos(tau)
         lo = pos.floor().long().clamp_(0, self.B - 1)
         hi = (lo + 1).clamp_(max=self.B - 1)
         f = (pos - lo.double()).clamp_(0, 1)
-        std = (self.sq - self.mean**2).clamp(min=0).sqrt()
-        std = torch.maximum(std, 1e-3 * self.mean.abs() + 1e-6)
-        return (1 - f) * self.mean[lo] + f * self.mean[hi], (1 - f) * std[lo] + f * std[hi]
+        return (1 - f) * self.mean[lo] + f * self.mean[hi], (1 - f) * self.std[lo] + f * self.std[hi]
+
+
+def retrace_returns(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """``G_t = A_t + B_t G_{t+1}`` backwards over the time axis 0 of ``[T, E]`` (``B_{T-1} = 0``)."""
+    G = torch.empty_like(A)
+    g = torch.zeros_like(A[0])
+    for t in range(A.shape[0] - 1, -1, -1):
+        g = A[t] + B[t] * g
+        G[t] = g
+    return G
 
 
 class MinimaxQLoss(LossModule):
-    """Minimax-Q regression on normalised targets; holds the target network for ``SoftUpdate``."""
+    """Minimax-Q regression on normalised targets; holds the target network's parameters."""
 
     value_network: TensorDictModule
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
-    def __init__(self, value_network: TensorDictModule, scale: BucketScale, shape, forced, settings: DQNSettings, N: int):
+    def __init__(self, value_network: TensorDictModule, scale: BucketScale, shape, settings: DQNSettings, N: int):
         super().__init__()
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
         self.scale = scale
-        self.shape, self.forced, self.settings, self.N = shape, forced, settings, N
+        self.shape, self.settings, self.N = shape, settings, N
 
     def matrices(self, tau: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Unnormalised ``Q(tau, ., .)`` in float64 from the online (or target) network."""
@@ -195,40 +224,25 @@ class MinimaxQLoss(LossModule):
         mu, sd = self.scale(tau)
         return mu[..., None, None] + sd[..., None, None] * out
 
-    def stage_value(self, tau: torch.Tensor, online_pick: bool) -> torch.Tensor:
-        with torch.no_grad():
-            Qt = self.matrices(tau, target=True)
-            if online_pick:  # double minimax-Q: strategies from the online net, values from the target
-                _, x, y = matrix_game.solve(self.matrices(tau))
-                V = (x.unsqueeze(-1) * Qt * y.unsqueeze(-2)).sum((-1, -2))
-            else:
-                V, _, _ = matrix_game.solve(Qt)
-            if self.forced is not None:
-                i, j = self.forced
-                V = torch.where(tau == self.N - 1, Qt[..., i, j], V)
-        return V
-
-    def targets(self, batch: TensorDict) -> torch.Tensor:
-        s = self.settings
-        tau_next = batch["tau_next"]
-        zero = torch.zeros(1, dtype=tau_next.dtype, device=tau_next.device)
-        both = self.stage_value(torch.cat([tau_next, zero]), s.variant == "double")
-        eta = s.eta if s.variant == "discounted" else 1.0
-        return batch["cost"] + eta * both[:-1] - both[-1]
-
     def forward(self, batch: TensorDict) -> TensorDict:
-        m, n = self.shape
+        """Mean squared error of the normalised prediction: of the played cell of each sampled
+        transition, or (``regression=cells``) of every visited cell of each state in the batch,
+        weighted by ``batch["weight"]``, the number of its stored targets."""
         tau = batch["tau"]
-        y = self.targets(batch)
-        self.scale.update(tau, y)
         mu, sd = self.scale(tau)
-        y_n = ((y - mu) / sd).float()
         td = TensorDict({"features": features(tau, self.N, self.settings.fourier)}, batch_size=tau.shape)
         with self.value_network_params.to_module(self.value_network):
             pred = self.value_network(td)["q_normalised"]
-        idx = (batch["a_c"] * n + batch["a_a"]).unsqueeze(-1)
-        pred_a = pred.gather(-1, idx).squeeze(-1)
-        loss = nn.functional.smooth_l1_loss(pred_a, y_n)
+        # squared error, not Huber: the targets' noise is skewed (rare deep excursions), and a
+        # robust loss would learn a median rather than the expectation the Bellman equation needs
+        if "weight" in batch.keys():  # [S, m * n]: mean targets and counts per cell
+            w = batch["weight"]
+            err = (pred - ((batch["target"] - mu.unsqueeze(-1)) / sd.unsqueeze(-1)).float()) ** 2
+            loss = (w * err).sum() / w.sum()
+        else:
+            n = self.shape[1]
+            pred_a = pred.gather(-1, (batch["a_c"] * n + batch["a_a"]).unsqueeze(-1)).squeeze(-1)
+            loss = ((pred_a - ((batch["target"] - mu) / sd).float()) ** 2).mean()
         return TensorDict({"loss": loss}, batch_size=[])
 
 
@@ -242,34 +256,67 @@ class MinimaxDQN:
         N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
         self.N, self.shape = N, (m, n)
         self.forced = _forced_from_masks(*self.sampler.masks())
+        self.eta = s.eta if s.variant == "discounted" else 1.0
+        # a spread of exploration rates: exploring environments cover the cells, the others give
+        # long traces (exploratory actions cut the Retrace traces)
+        self.eps_power = 1.0 + s.eps_alpha * torch.linspace(0.0, 1.0, s.n_envs, dtype=torch.float64, device=self.device)
         torch.manual_seed(s.seed)
         mlp = MLP(in_features=2 + 2 * s.fourier, out_features=m * n, depth=s.depth, num_cells=s.hidden,
                   activation_class=nn.SiLU, device=self.device)
         self.network = TensorDictModule(mlp, in_keys=["features"], out_keys=["q_normalised"])
-        self.scale = BucketScale(N, s.buckets, s.stats_rate).to(self.device)
-        self.loss = MinimaxQLoss(self.network, self.scale, self.shape, self.forced, s, N)
-        self.updater = SoftUpdate(self.loss, tau=s.tau_target)
+        self.scale = BucketScale(N, s.buckets).to(self.device)
+        self.loss = MinimaxQLoss(self.network, self.scale, self.shape, s, N)
+        self.updater = HardUpdate(self.loss, value_network_update_interval=1)  # one copy per call
         self.optim = torch.optim.Adam(self.loss.value_network_params.values(True, True), lr=s.lr)
         self.gen = torch.Generator(device=self.device).manual_seed(s.seed)
         self.buffer_gen = torch.Generator(device=self.device).manual_seed(s.seed + 1)
-        self.buffer = ReplayBuffer(storage=LazyTensorStorage(s.buffer_size, device=self.device), batch_size=s.batch_size,
-                                   generator=self.buffer_gen)
+        # time-major [T, n_envs]: each column is one environment's trajectory, cut at restarts
+        self.buffer = ReplayBuffer(storage=LazyTensorStorage(s.buffer_size // s.n_envs * s.n_envs, device=self.device,
+                                                             ndim=2),
+                                   batch_size=s.batch_size, generator=self.buffer_gen)
         self.tau = torch.zeros(s.n_envs, dtype=torch.int64, device=self.device)
         self.env_steps = 0
         self.grad_steps = 0
         self.iteration = 0
+        self.target_updates = 0
+        self.rho = 0.0
+        self.cells = None
+        self.Q_avg = None
         self.last_loss = float("nan")
         self.refresh()
+        self._target_tables()
 
     # -- policies --------------------------------------------------------------------------------
-    def tables(self, target: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Stage values and equilibrium strategies at every state ``0..N-1`` (tabular pair)."""
+    def matrices(self, target: bool = False) -> torch.Tensor:
+        """The online (or target) network's ``Q(tau, ., .)`` at every state ``0..N-1``."""
         with torch.no_grad():
-            Q = self.loss.matrices(torch.arange(self.N, device=self.device), target=target)
-        return stage_solve(Q, self.forced)
+            return self.loss.matrices(torch.arange(self.N, device=self.device), target=target)
+
+    def tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The learned policy: stage values and equilibria at every state ``0..N-1`` (a tabular pair)
+        of the Polyak average of the online network's ``Q`` over the target updates."""
+        return stage_solve(self.Q_avg if self.Q_avg is not None else self.matrices(), self.forced)
 
     def refresh(self) -> None:
-        self.V, self.x, self.y = self.tables()
+        """The behaviour policy's tables: the online network's stage equilibria; and the average."""
+        Q = self.matrices()
+        self.V, self.x, self.y = stage_solve(Q, self.forced)
+        if self.target_updates > 0:
+            a = self.settings.policy_average
+            self.Q_avg = Q.clone() if self.Q_avg is None else self.Q_avg.lerp_(Q, a)
+
+    def _target_tables(self) -> None:
+        """The target network's ``Q'``, ``V'`` and target policy at every holding time.
+
+        For the double variant the strategies come from the online network (call before the
+        target update) and the target network scores them."""
+        Qt = self.matrices(target=True)
+        if self.settings.variant == "double":
+            _, x, y = stage_solve(self.matrices(), self.forced)
+            V = (x.unsqueeze(-1) * Qt * y.unsqueeze(-2)).sum((-1, -2))
+        else:
+            V, x, y = stage_solve(Qt, self.forced)
+        self.Qt, self.Vt, self.xt, self.yt = Qt, V, x, y
 
     @property
     def value_estimate(self) -> float:
@@ -281,34 +328,129 @@ class MinimaxDQN:
         s = self.settings
         return s.eps_start + min(1.0, self.env_steps / s.eps_decay_steps) * (s.eps_end - s.eps_start)
 
+    def behaviour_prob(self, tau, a_c, a_a, eps: torch.Tensor) -> torch.Tensor:
+        """``mu(a_c, a_a | tau)`` of the epsilon-mixed behaviour pair (1 where the pair is forced)."""
+        m, n = self.shape
+        p = ((1 - eps) * self.x[tau, a_c] + eps / m) * ((1 - eps) * self.y[tau, a_a] + eps / n)
+        if self.forced is not None:
+            p = torch.where(tau == self.N - 1, torch.ones_like(p), p)
+        return p
+
+    # -- targets ---------------------------------------------------------------------------------
+    def estimate_rho(self, data: TensorDict) -> float:
+        """One-step RVI level ``val_a E[c + eta V'(s') | 0, a] - V'(0)`` from transitions out of 0."""
+        m, n = self.shape
+        at0 = data["tau"] == 0
+        cell = (data["a_c"] * n + data["a_a"])[at0]
+        y1 = (data["cost"] + self.eta * self.Vt[data["tau_next"]])[at0]
+        cnt = torch.bincount(cell, minlength=m * n).double()
+        tot = torch.zeros(m * n, dtype=torch.float64, device=self.device).index_add_(0, cell, y1)
+        prior = (self.Qt[0] + self.Vt[0]).reshape(-1)  # what Q'(0, a) says E[c + eta V'] is
+        Q0 = ((tot + RHO_PRIOR * prior) / (cnt + RHO_PRIOR)).view(1, m, n)
+        return float(matrix_game.solve(Q0)[0][0] - self.Vt[0])
+
+    def one_step_targets(self, cost, tau_next) -> torch.Tensor:
+        """``c + eta V'(s') - V'(0)``: new transitions' targets until the next target update."""
+        return cost + self.eta * self.Vt[tau_next] - self.Vt[0]
+
+    def recompute_targets(self) -> None:
+        """Retrace(lambda) targets of every stored transition from the current target tables."""
+        s = self.settings
+        storage = self.buffer.storage
+        capacity = storage.shape[0]
+        rows = min(self.iteration, capacity)  # the writer fills rows 0, 1, ... round-robin, one per step
+        data = storage[:rows]
+        newest = (self.iteration - 1) % capacity
+        order = (torch.arange(rows, device=self.device) + newest + 1) % rows  # oldest .. newest
+        d = data[order]
+        self.rho = self.estimate_rho(d)
+        tau, a_c, a_a = d["tau"], d["a_c"], d["a_a"]
+        boot = self.Vt[d["tau_next"]]
+        # kappa_{t+1} and Q'(s_{t+1}, a_{t+1}) of each row's successor, zero across restarts and at the end
+        pi = self.xt[tau, a_c] * self.yt[tau, a_a]
+        kappa = s.trace_lambda * torch.clamp(pi / d["mu"], max=1.0)
+        q_sa = self.Qt[tau, a_c, a_a]
+        kappa_next = torch.zeros_like(boot)
+        q_next = torch.zeros_like(boot)
+        kappa_next[:-1] = kappa[1:] * d["cont"][:-1]
+        q_next[:-1] = q_sa[1:]
+        A = d["cost"] - self.rho + self.eta * (boot - kappa_next * q_next)
+        G = retrace_returns(A, self.eta * kappa_next)
+        target = G - (float(self.Vt[0]) - self.rho)
+        full = torch.empty_like(target)
+        full[order] = target
+        data["target"].copy_(full)  # data is a view of the storage
+        if s.regression == "cells":
+            # the regression's targets are the cell means: normalise those, not the raw returns,
+            # whose heavy tails would make sigma far larger than the precision the policy needs
+            self.cells = c = self.cell_means(tau.reshape(-1), a_c.reshape(-1), a_a.reshape(-1), target.reshape(-1))
+            seen = c["weight"] > 0
+            self.scale.fit(c["tau"].unsqueeze(-1).expand_as(seen)[seen], c["target"][seen], c["weight"][seen])
+        else:
+            self.scale.fit(tau.reshape(-1), target.reshape(-1))
+
+    def cell_means(self, tau, a_c, a_a, target) -> TensorDict:
+        """Every visited state with the count and mean target of each of its ``m x n`` cells. The
+        network's input is discrete, so least squares over all stored targets equals
+        count-weighted least squares on these means: the whole buffer enters every gradient step,
+        without minibatch noise, at the cost of one forward pass per visited state."""
+        m, n = self.shape
+        idx = (tau * m + a_c) * n + a_a
+        cnt = torch.bincount(idx, minlength=self.N * m * n).double().view(self.N, m * n)
+        tot = torch.zeros(self.N * m * n, dtype=torch.float64, device=self.device).index_add_(0, idx, target)
+        seen = torch.nonzero(cnt.sum(-1)).squeeze(-1)
+        cnt, tot = cnt[seen], tot.view(self.N, m * n)[seen]
+        return TensorDict({"tau": seen, "target": tot / cnt.clamp(min=1), "weight": cnt.float()}, batch_size=seen.shape)
+
+    def target_update(self) -> None:
+        """One fitted minimax-Q iteration ends: freeze the online network as the target, rebuild
+        the target tables, the level, the targets and their statistics, and the behaviour policy."""
+        if self.settings.variant == "double":
+            self._target_tables()  # online strategies scored by the previous target network
+            self.updater.step()
+        else:
+            self.updater.step()
+            self._target_tables()
+        self.recompute_targets()
+        self.target_updates += 1
+        self.refresh()
+
     # -- one iteration: every environment steps once, then gradient steps ------------------------
     def update(self) -> None:
         s = self.settings
-        if self.iteration % s.policy_every == 0:
-            self.refresh()
-        eps = self.epsilon()
+        eps = self.epsilon() ** self.eps_power
         tau = self.tau
         a_c, a_a = sample_actions(self.x, tau, eps, self.gen), sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
-        self.buffer.extend(TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next},
-                                      batch_size=tau.shape))
+        mu = self.behaviour_prob(tau, a_c, a_a, eps)
         if s.reset_prob > 0:
             u = torch.rand(tau.shape, generator=self.gen, device=self.device, dtype=torch.float64)
             fresh = torch.randint(0, self.N, tau.shape, generator=self.gen, device=self.device)
-            tau_next = torch.where(u < s.reset_prob, fresh, tau_next)
-        self.tau = tau_next
+            restart = u < s.reset_prob
+            self.tau = torch.where(restart, fresh, tau_next)
+        else:
+            restart = torch.zeros_like(tau, dtype=torch.bool)
+            self.tau = tau_next
+        step = TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next, "mu": mu,
+                           "cont": (~restart).double(), "target": self.one_step_targets(cost, tau_next)},
+                          batch_size=tau.shape)
+        self.buffer.extend(step.unsqueeze(-1))  # [n_envs, 1]: one time row of the [T, n_envs] storage
         self.env_steps += tau.shape[0]
         self.iteration += 1
-        if self.env_steps >= s.warmup_steps and len(self.buffer) >= s.batch_size:
-            for _ in range(s.updates_per_iter):
-                out = self.loss(self.buffer.sample())
-                self.optim.zero_grad()
-                out["loss"].backward()
-                nn.utils.clip_grad_norm_(self.loss.value_network_params.values(True, True), s.grad_clip)
-                self.optim.step()
-                self.updater.step()
-                self.grad_steps += 1
-                self.last_loss = float(out["loss"].detach())
+        if self.env_steps < s.warmup_steps or len(self.buffer) < s.batch_size:
+            return
+        if self.target_updates == 0:
+            self.target_update()  # the first targets: the untrained network's, over the warm-up data
+        for _ in range(s.updates_per_iter):
+            out = self.loss(self.cells if s.regression == "cells" else self.buffer.sample())
+            self.optim.zero_grad()
+            out["loss"].backward()
+            nn.utils.clip_grad_norm_(self.loss.value_network_params.values(True, True), s.grad_clip)
+            self.optim.step()
+            self.grad_steps += 1
+            self.last_loss = float(out["loss"].detach())
+            if self.grad_steps % s.target_every == 0:
+                self.target_update()
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -319,12 +461,17 @@ class MinimaxDQN:
             "env_steps": self.env_steps,
             "grad_steps": self.grad_steps,
             "iteration": self.iteration,
+            "target_updates": self.target_updates,
+            "rho": self.rho,
             "rng": self.gen.get_state(),
             "env_rng": self.sampler.rng_state(),
             "buffer": self.buffer.state_dict(),
             "buffer_rng": self.buffer_gen.get_state(),
             "torch_rng": torch.get_rng_state(),  # the replay buffer's sampler draws from it too
             "behaviour": (self.V.cpu().clone(), self.x.cpu().clone(), self.y.cpu().clone()),
+            "target_tables": tuple(t.cpu().clone() for t in (self.Qt, self.Vt, self.xt, self.yt)),
+            "Q_avg": None if self.Q_avg is None else self.Q_avg.cpu().clone(),
+            "cells": None if self.cells is None else self.cells.cpu().clone(),
             "settings": asdict(self.settings),
             "shape": (self.N, *self.shape),
         }
@@ -332,16 +479,16 @@ class MinimaxDQN:
     def load_state_dict(self, state: dict) -> None:
         if tuple(state["shape"]) != (self.N, *self.shape):
             raise ConfigError(f"the minimax-DQN state was learned on a game of shape {tuple(state['shape'])}")
-        # copy in place: the optimiser holds these very tensors
         own = self.loss.state_dict(keep_vars=True)
         if set(own) != set(state["loss_module"]):
             raise ConfigError("the minimax-DQN checkpoint does not match this network's architecture")
-        with torch.no_grad():
+        with torch.no_grad():  # copy in place: the optimiser holds these very tensors
             for k, v in state["loss_module"].items():
                 own[k].copy_(v)
         self.optim.load_state_dict(state["optimizer"])
         self.tau = state["tau"].to(self.device)
         self.env_steps, self.grad_steps, self.iteration = int(state["env_steps"]), int(state["grad_steps"]), int(state["iteration"])
+        self.target_updates, self.rho = int(state["target_updates"]), float(state["rho"])
         self.gen.set_state(state["rng"])
         self.sampler.set_rng_state(state["env_rng"])
         if "buffer" in state:
@@ -349,8 +496,11 @@ class MinimaxDQN:
             self.buffer_gen.set_state(state["buffer_rng"])
         if "torch_rng" in state:
             torch.set_rng_state(state["torch_rng"])
-        # the behaviour tables as they were (they refresh every policy_every iterations)
+        # the tables as they were (the double variant's cannot be rebuilt from the target network alone)
         self.V, self.x, self.y = (t.to(self.device) for t in state["behaviour"])
+        self.Qt, self.Vt, self.xt, self.yt = (t.to(self.device) for t in state["target_tables"])
+        self.Q_avg = None if state["Q_avg"] is None else state["Q_avg"].to(self.device)
+        self.cells = None if state["cells"] is None else state["cells"].to(self.device)
 
 
 def run(cfg, game, out_dir):
@@ -364,10 +514,10 @@ def run(cfg, game, out_dir):
     include_buffer = bool(cfg.solver.get("checkpoint_buffer", True))
 
     def save():
-        st = learner.state_dict()  # before any refresh: the behaviour tables resume as they were
+        st = learner.state_dict()
         if not include_buffer:
             st.pop("buffer")
-        _, x, y = learner.tables()  # the checkpoint's policy: the current network's stage equilibria
+        _, x, y = learner.tables()  # the checkpoint's policy
         tr.save(st, x.cpu().numpy(), y.cpu().numpy())
 
     t0 = time.perf_counter()
@@ -380,6 +530,8 @@ def run(cfg, game, out_dir):
             m = mon.evaluate(learner.env_steps, xe.cpu().numpy(), ye.cpu().numpy(), {
                 "train/loss": learner.last_loss,
                 "train/value_estimate": learner.value_estimate,
+                "train/rho": learner.rho,
+                "train/target_updates": learner.target_updates,
                 "train/epsilon": learner.epsilon(),
                 "train/env_steps_per_s": rate,
                 "train/grad_steps_per_s": (learner.grad_steps - g0) / max(time.perf_counter() - t0, 1e-9),
@@ -393,4 +545,5 @@ def run(cfg, game, out_dir):
     mon.close()
     _, x, y = learner.tables()
     return tr.result(x.cpu().numpy(), y.cpu().numpy(), train_s, grad_steps=learner.grad_steps,
-                     grad_steps_per_s=(learner.grad_steps - g0) / max(train_s, 1e-9), variant=settings.variant)
+                     grad_steps_per_s=(learner.grad_steps - g0) / max(train_s, 1e-9), variant=settings.variant,
+                     target_updates=learner.target_updates)

@@ -94,12 +94,13 @@ def stage_solve(Q: torch.Tensor, forced: tuple[int, int] | None) -> tuple[torch.
     return V, x, y
 
 
-def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps: float, gen: torch.Generator) -> torch.Tensor:
-    """Sample from the per-state strategy ``probs[tau]``; with probability ``eps`` a uniform action."""
+def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps, gen: torch.Generator) -> torch.Tensor:
+    """Sample from the per-state strategy ``probs[tau]``; with probability ``eps`` (a number, or
+    one per environment) a uniform action."""
     k = probs.shape[1]
     u = torch.rand(2, tau.shape[0], generator=gen, device=tau.device, dtype=torch.float64)
     greedy = (u[0].unsqueeze(-1) > probs.cumsum(-1)[:, :-1][tau]).sum(-1)
-    if eps <= 0:
+    if not torch.is_tensor(eps) and eps <= 0:
         return greedy
     # given u < eps, u / eps is again uniform: one draw gives the coin and the action
     uniform = (u[1] / eps * k).long().clamp_(max=k - 1)
