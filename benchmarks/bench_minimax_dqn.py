@@ -67,12 +67,17 @@ def main() -> None:
     ap.add_argument("--paper-s", type=float, default=120.0, help="wall-clock budget per paper-game run")
     ap.add_argument("--large-s", type=float, default=600.0, help="wall-clock budget per learner at N = 5000")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--parts", default="paper,large", help="comma-separated: paper, large")
     args = ap.parse_args()
     torch.set_num_threads(2)
     long = dict(steps=10**12, seed=args.seed)  # the wall-clock budget decides
-    print(f"paper system, N = 50 ({args.paper_s:.0f} s each):")
-    for lam in (0.4, 0.6):
-        dqn_report(game_of([f"game.lam_a={lam}"]), args.paper_s, DQNSettings(**long), f"lam_a = {lam}", 0.01)
+    parts = args.parts.split(",")
+    if "paper" in parts:
+        print(f"paper system, N = 50 ({args.paper_s:.0f} s each):")
+        for lam in (0.4, 0.6):
+            dqn_report(game_of([f"game.lam_a={lam}"]), args.paper_s, DQNSettings(**long), f"lam_a = {lam}", 0.01)
+    if "large" not in parts:
+        return
     print(f"large N: system=integrator game=lossy game.N=5000 ({args.large_s:.0f} s per learner):")
     g = game_of(["system=integrator", "game=lossy", "game.N=5000"])
     ex = solve(g)

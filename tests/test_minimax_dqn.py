@@ -83,7 +83,7 @@ def _hand_made_learner(game, trace_lambda):
                    cont=(~restart).double(), target=torch.zeros(2, dtype=torch.float64))
         rows.append(row)
         learner.buffer.extend(TensorDict(row, batch_size=[2]).unsqueeze(-1))
-        learner.iteration += 1
+        learner.rows += 1
         tau = torch.where(restart, torch.tensor([0, 7]), tau_next)
     return learner, rows[1:]  # the ring keeps the last 4 rows
 
@@ -111,7 +111,7 @@ def test_retrace_targets_on_a_hand_made_buffer(easy_game, trace_lambda):
     learner, rows = _hand_made_learner(easy_game, trace_lambda)
     learner.recompute_targets()
     storage = learner.buffer.storage[:]
-    newest = (learner.iteration - 1) % 4
+    newest = (learner.rows - 1) % 4
     order = [(newest + 1 + i) % 4 for i in range(4)]  # oldest .. newest rows of the ring
     for env in (0, 1):
         got = [float(storage["target"][r, env]) for r in order]
@@ -165,6 +165,15 @@ def test_checkpoint_round_trip_and_resume(easy_game):
         c.update()
     for (k, va), vc in zip(a.loss.state_dict().items(), c.loss.state_dict().values()):
         torch.testing.assert_close(va, vc, msg=k)
+    # saved without its replay buffer (solver.checkpoint_buffer=false): it refills and trains on
+    light = b.state_dict()
+    light.pop("buffer")
+    d = MinimaxDQN(SchedulingGameEnv(easy_game, seed=5), s_full)
+    d.load_state_dict(light)
+    updates = d.target_updates
+    while d.env_steps < s_full.steps:
+        d.update()
+    assert d.target_updates > updates and len(d.buffer) == d.rows * s_full.n_envs
 
 
 @pytest.mark.parametrize("kw, field", [

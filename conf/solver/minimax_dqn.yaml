@@ -10,7 +10,7 @@ regression: cells       # cells: exact least squares on every stored target | mi
 batch_size: 2048        # transitions per gradient step (regression=minibatch)
 updates_per_iter: 1     # gradient steps per batched environment step
 target_every: 30        # gradient steps per target update (one fitted minimax-Q iteration)
-trace_lambda: 0.95      # Retrace lambda of the targets; 0: one-step (RVI) targets
+trace_lambda: 0.8       # Retrace lambda of the targets; 0: one-step (RVI) targets
 lr: 0.001
 hidden: 64
 depth: 3

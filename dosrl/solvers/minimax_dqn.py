@@ -29,18 +29,34 @@ relative-value (RVI) target ``c + eta V'(s') - V'(0)`` of tabular Nash-Q. A mult
 on the level of ``V'`` (it is ``J~`` at the average-cost fixed point), and ``- (V'(0) - rho)``
 pins the level: ``V(0)`` estimates ``J~``.
 
+Regression (``solver.regression``). The network's input is a discrete holding time, so least
+squares over every stored target equals count-weighted least squares on the mean target of each
+visited ``(tau, a_c, a_a)`` cell. ``cells`` (default) regresses on those means with full-batch
+gradient steps: all of the buffer enters every step, with no minibatch noise, which the heavy
+tails of the returns otherwise make dominant. ``minibatch`` samples ``batch_size`` transitions
+from the replay buffer instead. The loss is the squared error, not Huber: the returns' noise is
+skewed (rare, very costly excursions), and a robust loss would learn a median rather than the
+expectation the Bellman equation needs.
+
+Scale of costs: ``tr(M f^tau(Pbar))`` and with it ``Q`` span orders of magnitude over the
+holding times. The network predicts ``(Q - mu(tau)) / sigma(tau)``, where ``mu`` and ``sigma``
+are the mean and standard deviation of the regression targets in log-spaced holding-time
+buckets, interpolated between buckets, recomputed at every target update and frozen in between
+(a per-state form of PopArt's target normalisation). Freezing them with the targets matters:
+statistics that track the targets at every gradient step feed back into the values they
+normalise, and made an earlier soft-update learner diverge in the mixing regime.
+
+Exploration: environment ``i`` of ``E`` plays its stage strategies epsilon-mixed with
+``eps^(1 + eps_alpha i / (E - 1))`` (Ape-X, Horgan et al. 2018), so that some environments cover
+the off-equilibrium cells while others, exploring little, keep the traces long; plus exploring
+restarts at uniformly drawn holding times. The learned policy is the stage equilibria of a Polyak
+average (rate ``policy_average`` per target update) of the online network's ``Q``, which smooths
+the iteration-to-iteration noise of fitted iteration.
+
 Variants (``solver.variant``): ``average`` (``eta = 1``), ``discounted`` (``eta < 1``; the
 relative form, whose ``V(0)`` is ``(1 - eta) V_eta(0) / (2 - eta)``, as in Nash-Q), ``double``
 (average cost; the online network picks the stage strategies, the previous target network scores
 them).
-
-Scale of costs: ``tr(M f^tau(Pbar))`` and with it ``Q`` span orders of magnitude over the
-holding times. The network predicts ``(Q - mu(tau)) / sigma(tau)``, where ``mu`` and ``sigma``
-are the mean and standard deviation of the buffer's targets in log-spaced holding-time buckets,
-interpolated between buckets, recomputed at every target update and frozen in between (a
-per-state form of PopArt's target normalisation). Freezing them with the targets matters:
-statistics that track the targets at every gradient step feed back into the values they
-normalise, and made the earlier soft-update learner diverge in the mixing regime.
 """
 
 from __future__ import annotations
@@ -82,7 +98,7 @@ class DQNSettings:
     batch_size: int = 2048  # transitions per gradient step (regression=minibatch)
     updates_per_iter: int = 1  # gradient steps per batched environment step
     target_every: int = 30  # gradient steps per target update (one fitted minimax-Q iteration)
-    trace_lambda: float = 0.95  # Retrace lambda of the targets; 0 gives one-step (RVI) targets
+    trace_lambda: float = 0.8  # Retrace lambda of the targets; 0 gives one-step (RVI) targets
     lr: float = 1e-3
     hidden: int = 64
     depth: int = 3
@@ -191,11 +207,13 @@ class BucketScale(nn.Module):
         return (1 - f) * self.mean[lo] + f * self.mean[hi], (1 - f) * self.std[lo] + f * self.std[hi]
 
 
-def retrace_returns(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
-    """``G_t = A_t + B_t G_{t+1}`` backwards over the time axis 0 of ``[T, E]`` (``B_{T-1} = 0``)."""
+def retrace_returns(A: torch.Tensor, B: torch.Tensor, order: torch.Tensor | None = None) -> torch.Tensor:
+    """``G_t = A_t + B_t G_{t+1}`` backwards in time over the rows of ``[T, E]``, where time runs
+    through the rows in ``order`` (default ``0..T-1``); ``B`` must be zero at the last."""
     G = torch.empty_like(A)
     g = torch.zeros_like(A[0])
-    for t in range(A.shape[0] - 1, -1, -1):
+    rows = range(A.shape[0] - 1, -1, -1) if order is None else order.flip(0).tolist()
+    for t in rows:
         g = A[t] + B[t] * g
         G[t] = g
     return G
@@ -278,6 +296,7 @@ class MinimaxDQN:
         self.env_steps = 0
         self.grad_steps = 0
         self.iteration = 0
+        self.rows = 0  # time rows written to the replay buffer
         self.target_updates = 0
         self.rho = 0.0
         self.cells = None
@@ -354,32 +373,28 @@ class MinimaxDQN:
         return cost + self.eta * self.Vt[tau_next] - self.Vt[0]
 
     def recompute_targets(self) -> None:
-        """Retrace(lambda) targets of every stored transition from the current target tables."""
+        """Retrace(lambda) targets of every stored transition from the current target tables.
+
+        Works on the storage in place, in its ring order: row ``r``'s successor is row
+        ``r + 1 (mod rows)``, except for the newest row, whose successor is not written yet."""
         s = self.settings
         storage = self.buffer.storage
         capacity = storage.shape[0]
-        rows = min(self.iteration, capacity)  # the writer fills rows 0, 1, ... round-robin, one per step
-        data = storage[:rows]
-        newest = (self.iteration - 1) % capacity
-        order = (torch.arange(rows, device=self.device) + newest + 1) % rows  # oldest .. newest
-        d = data[order]
+        rows = min(self.rows, capacity)  # the writer fills rows 0, 1, ... round-robin, one per step
+        d = storage[:rows]  # a view
+        newest = (self.rows - 1) % capacity
         self.rho = self.estimate_rho(d)
         tau, a_c, a_a = d["tau"], d["a_c"], d["a_a"]
-        boot = self.Vt[d["tau_next"]]
         # kappa_{t+1} and Q'(s_{t+1}, a_{t+1}) of each row's successor, zero across restarts and at the end
-        pi = self.xt[tau, a_c] * self.yt[tau, a_a]
-        kappa = s.trace_lambda * torch.clamp(pi / d["mu"], max=1.0)
-        q_sa = self.Qt[tau, a_c, a_a]
-        kappa_next = torch.zeros_like(boot)
-        q_next = torch.zeros_like(boot)
-        kappa_next[:-1] = kappa[1:] * d["cont"][:-1]
-        q_next[:-1] = q_sa[1:]
-        A = d["cost"] - self.rho + self.eta * (boot - kappa_next * q_next)
-        G = retrace_returns(A, self.eta * kappa_next)
-        target = G - (float(self.Vt[0]) - self.rho)
-        full = torch.empty_like(target)
-        full[order] = target
-        data["target"].copy_(full)  # data is a view of the storage
+        kappa = s.trace_lambda * torch.clamp(self.xt[tau, a_c] * self.yt[tau, a_a] / d["mu"], max=1.0)
+        kappa_next = torch.roll(kappa, -1, dims=0).mul_(d["cont"])
+        kappa_next[newest] = 0.0
+        q_next = torch.roll(self.Qt[tau, a_c, a_a], -1, dims=0)
+        A = d["cost"] - self.rho + self.eta * (self.Vt[d["tau_next"]] - kappa_next * q_next)
+        order = (torch.arange(rows, device=self.device) + newest + 1) % rows  # oldest .. newest
+        G = retrace_returns(A, self.eta * kappa_next, order)
+        target = G.sub_(float(self.Vt[0]) - self.rho)
+        d["target"].copy_(target)
         if s.regression == "cells":
             # the regression's targets are the cell means: normalise those, not the raw returns,
             # whose heavy tails would make sigma far larger than the precision the policy needs
@@ -435,6 +450,7 @@ class MinimaxDQN:
                            "cont": (~restart).double(), "target": self.one_step_targets(cost, tau_next)},
                           batch_size=tau.shape)
         self.buffer.extend(step.unsqueeze(-1))  # [n_envs, 1]: one time row of the [T, n_envs] storage
+        self.rows += 1
         self.env_steps += tau.shape[0]
         self.iteration += 1
         if self.env_steps < s.warmup_steps or len(self.buffer) < s.batch_size:
@@ -466,6 +482,7 @@ class MinimaxDQN:
             "rng": self.gen.get_state(),
             "env_rng": self.sampler.rng_state(),
             "buffer": self.buffer.state_dict(),
+            "rows": self.rows,
             "buffer_rng": self.buffer_gen.get_state(),
             "torch_rng": torch.get_rng_state(),  # the replay buffer's sampler draws from it too
             "behaviour": (self.V.cpu().clone(), self.x.cpu().clone(), self.y.cpu().clone()),
@@ -494,6 +511,9 @@ class MinimaxDQN:
         if "buffer" in state:
             self.buffer.load_state_dict(state["buffer"])
             self.buffer_gen.set_state(state["buffer_rng"])
+            self.rows = int(state["rows"])
+        else:  # saved without its buffer: refill from empty (the cell means carry on until then)
+            self.rows = 0
         if "torch_rng" in state:
             torch.set_rng_state(state["torch_rng"])
         # the tables as they were (the double variant's cannot be rebuilt from the target network alone)
