@@ -27,6 +27,6 @@ policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage e
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000
-checkpoint_buffer: true # include the replay buffer in checkpoints (exact resume)
+checkpoint_buffer: true # include the replay buffer in checkpoints: exact resume, ~256 MB at the default buffer_size
 resume: null
 progress: true
