@@ -207,13 +207,12 @@ class BucketScale(nn.Module):
         return (1 - f) * self.mean[lo] + f * self.mean[hi], (1 - f) * self.std[lo] + f * self.std[hi]
 
 
-def retrace_returns(A: torch.Tensor, B: torch.Tensor, order: torch.Tensor | None = None) -> torch.Tensor:
+def retrace_returns(A: torch.Tensor, B: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
     """``G_t = A_t + B_t G_{t+1}`` backwards in time over the rows of ``[T, E]``, where time runs
-    through the rows in ``order`` (default ``0..T-1``); ``B`` must be zero at the last."""
+    through the rows in ``order``; ``B`` must be zero at the last of them."""
     G = torch.empty_like(A)
     g = torch.zeros_like(A[0])
-    rows = range(A.shape[0] - 1, -1, -1) if order is None else order.flip(0).tolist()
-    for t in rows:
+    for t in order.flip(0).tolist():
         g = A[t] + B[t] * g
         G[t] = g
     return G
@@ -295,7 +294,6 @@ class MinimaxDQN:
         self.tau = torch.zeros(s.n_envs, dtype=torch.int64, device=self.device)
         self.env_steps = 0
         self.grad_steps = 0
-        self.iteration = 0
         self.rows = 0  # time rows written to the replay buffer
         self.target_updates = 0
         self.rho = 0.0
@@ -430,7 +428,7 @@ class MinimaxDQN:
         self.target_updates += 1
         self.refresh()
 
-    # -- one iteration: every environment steps once, then gradient steps ------------------------
+    # -- one step: every environment steps once, then gradient steps -----------------------------
     def update(self) -> None:
         s = self.settings
         eps = self.epsilon() ** self.eps_power
@@ -452,7 +450,6 @@ class MinimaxDQN:
         self.buffer.extend(step.unsqueeze(-1))  # [n_envs, 1]: one time row of the [T, n_envs] storage
         self.rows += 1
         self.env_steps += tau.shape[0]
-        self.iteration += 1
         if self.env_steps < s.warmup_steps or len(self.buffer) < s.batch_size:
             return
         if self.target_updates == 0:
@@ -476,7 +473,6 @@ class MinimaxDQN:
             "tau": self.tau.cpu().clone(),
             "env_steps": self.env_steps,
             "grad_steps": self.grad_steps,
-            "iteration": self.iteration,
             "target_updates": self.target_updates,
             "rho": self.rho,
             "rng": self.gen.get_state(),
@@ -504,7 +500,7 @@ class MinimaxDQN:
                 own[k].copy_(v)
         self.optim.load_state_dict(state["optimizer"])
         self.tau = state["tau"].to(self.device)
-        self.env_steps, self.grad_steps, self.iteration = int(state["env_steps"]), int(state["grad_steps"]), int(state["iteration"])
+        self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
         self.target_updates, self.rho = int(state["target_updates"]), float(state["rho"])
         self.gen.set_state(state["rng"])
         self.sampler.set_rng_state(state["env_rng"])
