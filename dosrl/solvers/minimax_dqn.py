@@ -300,8 +300,10 @@ class MinimaxDQN:
         self.cells = None
         self.Q_avg = None
         self.last_loss = float("nan")
-        self.refresh()
-        self._target_tables()
+        Q = self.matrices()
+        solved = stage_solve(Q, self.forced)
+        self._set_target_tables(Q, solved)
+        self.refresh(Q, solved)
 
     # -- policies --------------------------------------------------------------------------------
     def matrices(self, target: bool = False) -> torch.Tensor:
@@ -314,26 +316,25 @@ class MinimaxDQN:
         of the Polyak average of the online network's ``Q`` over the target updates."""
         return stage_solve(self.Q_avg if self.Q_avg is not None else self.matrices(), self.forced)
 
-    def refresh(self) -> None:
-        """The behaviour policy's tables: the online network's stage equilibria; and the average."""
-        Q = self.matrices()
-        self.V, self.x, self.y = stage_solve(Q, self.forced)
+    def refresh(self, Q: torch.Tensor, solved) -> None:
+        """The behaviour policy's tables from the online network's ``Q`` and its stage solution
+        ``(V, x, y)``; and the Polyak average."""
+        self.V, self.x, self.y = solved
         if self.target_updates > 0:
             a = self.settings.policy_average
             self.Q_avg = Q.clone() if self.Q_avg is None else self.Q_avg.lerp_(Q, a)
 
-    def _target_tables(self) -> None:
-        """The target network's ``Q'``, ``V'`` and target policy at every holding time.
+    def _set_target_tables(self, Q: torch.Tensor, solved) -> None:
+        """``Q'``, ``V'`` and the target policy at every holding time for the iteration that starts,
+        from the online network's ``Q`` (about to be frozen as the target) and its stage solution.
 
-        For the double variant the strategies come from the online network (call before the
-        target update) and the target network scores them."""
-        Qt = self.matrices(target=True)
+        For the double variant the online network's strategies are scored by the previous target
+        network (call before the target update)."""
+        V, x, y = solved
         if self.settings.variant == "double":
-            _, x, y = stage_solve(self.matrices(), self.forced)
-            V = (x.unsqueeze(-1) * Qt * y.unsqueeze(-2)).sum((-1, -2))
-        else:
-            V, x, y = stage_solve(Qt, self.forced)
-        self.Qt, self.Vt, self.xt, self.yt = Qt, V, x, y
+            Q = self.matrices(target=True)
+            V = (x.unsqueeze(-1) * Q * y.unsqueeze(-2)).sum((-1, -2))
+        self.Qt, self.Vt, self.xt, self.yt = Q, V, x, y
 
     @property
     def value_estimate(self) -> float:
@@ -418,15 +419,13 @@ class MinimaxDQN:
     def target_update(self) -> None:
         """One fitted minimax-Q iteration ends: freeze the online network as the target, rebuild
         the target tables, the level, the targets and their statistics, and the behaviour policy."""
-        if self.settings.variant == "double":
-            self._target_tables()  # online strategies scored by the previous target network
-            self.updater.step()
-        else:
-            self.updater.step()
-            self._target_tables()
+        Q = self.matrices()  # solved once: for the target tables and the behaviour policy
+        solved = stage_solve(Q, self.forced)
+        self._set_target_tables(Q, solved)
+        self.updater.step()
         self.recompute_targets()
         self.target_updates += 1
-        self.refresh()
+        self.refresh(Q, solved)
 
     # -- one step: every environment steps once, then gradient steps -----------------------------
     def update(self) -> None:
