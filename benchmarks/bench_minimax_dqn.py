@@ -17,7 +17,7 @@ import warnings
 
 import torch
 
-from dosrl.app import build, compose
+from dosrl.config import build_model
 from dosrl.envs import SchedulingGameEnv
 from dosrl.evaluate import nash_conv
 from dosrl.solvers.exact import solve
@@ -28,7 +28,7 @@ from dosrl.solvers.nash_q import NashQ, NashQSettings
 def game_of(overrides):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return build(compose(overrides))[1]
+        return build_model(overrides)[1]
 
 
 def run_for(learner, seconds: float, game, exact_value: float, policy, marks=(0.25, 0.5, 1.0)):

@@ -19,7 +19,9 @@ import warnings
 import numpy as np
 import torch
 
-from dosrl.app import build, compose
+from omegaconf import OmegaConf
+
+from dosrl.config import build_model, conf_dir
 from dosrl.envs import SchedulingGameEnv
 from dosrl.evaluate import evaluate_pair, nash_conv, thresholds
 from dosrl.solvers.exact import solve
@@ -31,15 +33,14 @@ OPENSPIEL_STEPS_PER_S = 500.0  # the issue's measurement of OpenSpiel's Multiage
 def game_at(lam_a):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return build(compose([f"game.lam_a={lam_a}"]))[1]
+        return build_model([f"game.lam_a={lam_a}"])[1]
 
 
 def default_settings(**kw):
-    cfg = compose(["solver=nash_q"]).solver
-    fields = NashQSettings.__dataclass_fields__
-    s = {k: cfg[k] for k in cfg if k in fields and cfg[k] is not None}
-    s.update(kw)
-    return NashQSettings(**s)
+    """The settings of conf/solver/nash_q.yaml (the command line's defaults), with changes."""
+    cfg = dict(OmegaConf.load(conf_dir() / "solver" / "nash_q.yaml"))
+    cfg.update(kw)
+    return NashQSettings.from_config(cfg)
 
 
 def main() -> None:

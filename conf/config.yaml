@@ -16,3 +16,48 @@ checkpoint_name: policy.pt
 post_eval: null
 # Skip a job whose run directory already holds a complete run of the same config.
 skip_existing: false
+
+hydra:
+  job:
+    name: dosrl
+    chdir: false
+  help:
+    app_name: dosrl
+    header: |-
+      dosrl: the control-and-scheduling game under denial-of-service attacks (Lu & Quevedo).
+      Solves the separated game G^N exactly or learns it, and writes summary.json and a policy
+      checkpoint (policy.pt) into the run directory (outputs/DATE/TIME, or hydra.run.dir=...).
+
+        dosrl [group=option ...] [key=value ...]        (the same as: python -m dosrl ...)
+        dosrl -m key=v1,v2                              a multirun sweep, one job per value
+    footer: |-
+      Scoring a checkpoint by Monte Carlo: python -m dosrl.evaluate checkpoint=PATH (--help there).
+      Docs: README.md and docs/model.md.
+    template: |-
+      ${hydra.help.header}
+
+      == Config groups ==
+        system   the plant: paper (default), scalar, three_state, integrator
+        game     the game G^N: paper (default), lossy, multilevel
+        solver   exact (default: strategy iteration), nash_q (tabular Nash-Q), minimax_dqn (neural minimax-Q)
+
+      == Main keys ==
+        system.A, system.B, system.C     plant x+ = A x + B u + w, y = C x + v (lists of lists)
+        system.Q, system.R               covariances of w and v (symmetric positive definite)
+        system.W, system.U               LQG weights of x and u; system.P0: initial covariance (finite horizon)
+        game.lam, game.lam_a             packet success without / under attack (lam_a < lam, both in [0, 1])
+        game.c_s, game.c_a               cost of a transmission / of an attack (>= 0)
+        game.N                           truncation: holding times 0..N-1, the tail aggregated in N-1
+        game.objective                   average (J~, default) | discounted (game.eta) | finite (game.horizon)
+        game.force_last                  force (transmit, attack) at N-1 as in the paper (eq. prob_Q)
+        game.success, game.cost_controller, game.cost_attacker   general m x n form (multi-level games)
+        solver.steps, solver.time_limit  learners: env-step budget, and seconds (null: no limit)
+        solver.resume                    learners: continue a checkpoint (same game and settings)
+        solver.monitor_exact             learners: judge the pair by the exact solver while training
+        seed, device, threads            random seed, cpu | cuda, torch CPU threads (null: default)
+        post_eval                        score the result by Monte Carlo into eval.json, e.g. post_eval.T=1000000
+        skip_existing                    skip a job whose run directory already holds this config's results
+
+      == Current config (override any key: key=value) ==
+      $CONFIG
+      ${hydra.help.footer}

@@ -22,3 +22,30 @@ eval:
     eps_decay_steps: 30000000
     reset_prob: 0.1
     seed: 0
+
+hydra:
+  job:
+    name: dosrl.evaluate
+  help:
+    app_name: dosrl.evaluate
+    header: |-
+      dosrl.evaluate: score a policy pair by Monte Carlo on either environment, beside its exact prediction.
+
+        python -m dosrl.evaluate checkpoint=PATH [eval.env=closed_loop] [eval.T=1000000]
+        python -m dosrl.evaluate policy=threshold policy.controller=3 policy.attacker=5
+        python -m dosrl.evaluate policy=random eval.attacker=best_response
+    template: |-
+      ${hydra.help.header}
+
+      == Main keys ==
+        checkpoint        a policy.pt written by python -m dosrl (scored on its own game; system.*/game.* move it)
+        policy            threshold (policy.controller, policy.attacker: thresholds) | random
+        eval.env          scheduling (the game G^N) | closed_loop (plant, Kalman filter, channel, LQG controller)
+        eval.T            measured steps, spread over eval.batch parallel environments
+        eval.attacker     policy | best_response (exact) | q_learning (the attacker learns its reply)
+        eval.method       fused (one draw per step) | kernel (the environments' step kernels)
+        eval.burn_in      steps discarded first (null: 0 for scheduling, 200 for closed_loop)
+      Writes eval.json into the run directory.
+
+      == Current config ==
+      $CONFIG

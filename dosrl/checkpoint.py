@@ -1,9 +1,14 @@
 """Policy checkpoints: what ``python -m dosrl`` saves and ``python -m dosrl.evaluate`` scores.
 
-A checkpoint is a ``torch.save`` dict with ``format = "dosrl-policy"``, the game's signature
-(``N`` and the action counts), the policies as float64 tensors (``[N, k]``, or ``[K, N, k]``
-for a finite horizon) and whatever the solver needs to resume (``state``). Files are written
-to a temporary name and renamed, so an interrupted run never leaves a half-written checkpoint.
+A checkpoint is a ``torch.save`` dict of data only (tensors and plain Python values, loaded
+with ``torch.load(weights_only=True)``: nothing in it is executed) with ``format =
+"dosrl-policy"`` and a format ``version``; the game's ``signature`` (``N`` and the action
+counts: what a policy must fit) and ``fingerprint`` (everything that defines the game); the
+policies as float64 tensors (``[N, k]``, or ``[K, N, k]`` for a finite horizon); ``value``, the
+exact value of that pair under the game's objective, and ``learned_estimate``, the learner's
+own estimate (None for the exact solver); the resolved config and command line; and whatever a
+learner needs to resume (``state``, with its ``settings``). Files are written to a temporary
+name and renamed, so an interrupted run never leaves a half-written checkpoint.
 """
 
 from __future__ import annotations
@@ -16,13 +21,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-FORMAT = "dosrl-policy"
-VERSION = 1
-
-__all__ = ["save_checkpoint", "load_checkpoint", "check_signature", "atomic_write_json", "CheckpointError"]
-
-
 from .errors import ConfigError
+from .game import fingerprint_diff
+
+FORMAT = "dosrl-policy"
+VERSION = 2  # 2: game fingerprint, exact value of the pair, learner settings; data-only payload
+
+__all__ = ["save_checkpoint", "load_checkpoint", "check_signature", "check_fingerprint", "atomic_write_json",
+           "CheckpointError", "FORMAT", "VERSION"]
 
 
 class CheckpointError(ConfigError):
@@ -59,8 +65,9 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
-def save_checkpoint(path, *, solver: str, signature: dict, controller, attacker, value: float | None = None,
-                    objective: str = "average", config: dict | None = None, state: dict | None = None,
+def save_checkpoint(path, *, solver: str, signature: dict, fingerprint: dict, controller, attacker,
+                    value: float | None, learned_estimate: float | None = None, objective: str = "average",
+                    config: dict | None = None, state: dict | None = None,
                     overrides: list[str] | None = None) -> Path:
     path = Path(path)
     payload = {
@@ -68,10 +75,12 @@ def save_checkpoint(path, *, solver: str, signature: dict, controller, attacker,
         "version": VERSION,
         "solver": solver,
         "signature": dict(signature),
+        "fingerprint": dict(fingerprint),
         "objective": objective,
         "controller": torch.as_tensor(np.asarray(controller), dtype=torch.float64),
         "attacker": torch.as_tensor(np.asarray(attacker), dtype=torch.float64),
-        "value": value,
+        "value": None if value is None else float(value),  # exact value of this pair
+        "learned_estimate": None if learned_estimate is None else float(learned_estimate),
         "config": config,
         "overrides": list(overrides or []),  # the command line that made it (Hydra overrides)
         "state": state,
@@ -81,24 +90,44 @@ def save_checkpoint(path, *, solver: str, signature: dict, controller, attacker,
 
 
 def load_checkpoint(path) -> dict:
-    """Load and sanity-check a checkpoint; raises :class:`CheckpointError` with a clear message."""
+    """Load and sanity-check a checkpoint; raises :class:`CheckpointError` with a clear message.
+
+    Only data is loaded (``weights_only=True``): a file that needs code to unpickle is refused.
+    """
     path = Path(str(path))
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # any unpickling failure means the file is not a checkpoint
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, corrupt, foreign, or holding code: not a checkpoint we load
         raise CheckpointError(f"checkpoint {path} is corrupt or not a dosrl checkpoint ({type(exc).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a dosrl policy checkpoint")
-    for key in ("signature", "controller", "attacker"):
+    if data.get("version") != VERSION:
+        raise CheckpointError(f"checkpoint {path} has format version {data.get('version')}, this dosrl reads "
+                              f"version {VERSION}: re-create it with this version")
+    for key in ("signature", "fingerprint", "controller", "attacker", "solver"):
         if key not in data:
             raise CheckpointError(f"checkpoint {path} is corrupt: it has no '{key}'")
+    for key in ("controller", "attacker"):
+        if not isinstance(data[key], torch.Tensor) or data[key].dim() not in (2, 3):
+            raise CheckpointError(f"checkpoint {path} is corrupt: '{key}' is not a policy table")
     return data
 
 
+def check_fingerprint(data: dict, game, path="checkpoint") -> None:
+    """Refuse a checkpoint made for another game: any difference in the game's fingerprint
+    (success matrix, action costs, state-cost table, N, objective, eta, horizon, force_last)."""
+    saved = data.get("fingerprint")
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"{path} holds no game fingerprint: it cannot be matched to a game")
+    diff = fingerprint_diff(saved, game.fingerprint())
+    if diff:
+        raise CheckpointError(f"{path} was made for another game (it differs in {', '.join(diff)})")
+
+
 def check_signature(data: dict, game, path="checkpoint") -> None:
-    """Refuse a checkpoint made for another game (different N or action sets)."""
+    """Refuse a checkpoint whose policies do not fit ``game`` (different N or action sets)."""
     want, have = game.signature(), data["signature"]
     diff = [k for k in want if have.get(k) != want[k]]
     if diff:

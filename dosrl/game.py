@@ -27,14 +27,14 @@ import torch
 from .errors import ConfigError
 from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
 
-__all__ = ["SchedulingGame", "make_game", "game_from_config", "OBJECTIVES"]
+__all__ = ["SchedulingGame", "make_game", "game_from_config", "fingerprint_diff", "OBJECTIVES"]
 
 OBJECTIVES = ("average", "discounted", "finite")
 
 
 @dataclass(frozen=True)
 class SchedulingGame:
-    """A validated truncated game. Arrays are float64 numpy; :meth:`tensors` gives torch."""
+    """A validated truncated game; arrays are float64 numpy."""
 
     N: int
     success: np.ndarray  # [m, n] arrival probability for (controller action, attacker action)
@@ -73,16 +73,88 @@ class SchedulingGame:
         """``[m, n]``: ``cost_controller[i] - cost_attacker[j]``."""
         return self.cost_controller[:, None] - self.cost_attacker[None, :]
 
+    def n_actions(self, player: str) -> int:
+        if player == "controller":
+            return self.n_controller
+        if player == "attacker":
+            return self.n_attacker
+        raise ConfigError(f"player must be 'controller' or 'attacker', got {player!r}")
+
+    def allowed_actions(self, player: str) -> np.ndarray | None:
+        """Boolean ``[N, k]`` of the actions ``player`` may take (eq. prob_Q: only the forced one
+        at ``N - 1``), or None when every action is allowed everywhere."""
+        k = self.n_actions(player)
+        if self.forced is None:
+            return None
+        mask = np.ones((self.N, k), dtype=bool)
+        mask[-1] = False
+        mask[-1, self.forced[0] if player == "controller" else self.forced[1]] = True
+        return mask
+
     def stage_cost(self, state_cost: np.ndarray | None = None) -> np.ndarray:
-        """Expected stage cost ``r[s, i, j]`` (shape ``[N, m, n]``)."""
+        """Expected stage cost ``r[s, i, j]`` (shape ``[N, m, n]``), paid at ``tau_k``: after
+        the step's transmission, so an arrival pays ``c[0]`` and a failure ``c[n(s)]``."""
         c = self.state_cost if state_cost is None else state_cost
         p = self.success[None]
         c_next = c[self.next_state][:, None, None]
         return self.action_cost[None] + p * c[0] + (1.0 - p) * c_next
 
+    def shapley(self, u: np.ndarray, eta: float, stage: np.ndarray | None = None) -> np.ndarray:
+        """The stationary Shapley operator's stage games (eq. policy), ``[N, m, n]``:
+
+            Q[s, i, j] = r(s, i, j) + eta (1 - p_ij) u_{n(s)}
+
+        for relative values ``u`` with ``u_0 = 0`` (so the arrival term drops out).
+        """
+        stage = self.stage_cost() if stage is None else stage
+        return stage + eta * (1.0 - self.success)[None] * u[self.next_state][:, None, None]
+
+    def finite_shapley(self, state_cost: np.ndarray, V_next: np.ndarray) -> np.ndarray:
+        """The finite-horizon Shapley operator (Theorem 1): ``Q_k[s, i, j]``, the stage cost under
+        step ``k``'s state costs ``c`` plus the continuation ``V_{k+1}``:
+
+            Q_k[s, i, j] = a_ij + p_ij (c[0] + V_{k+1}[0]) + (1 - p_ij) (c[n(s)] + V_{k+1}[n(s)]).
+        """
+        nxt = self.next_state
+        p = self.success[None]
+        c, V = state_cost, V_next
+        return self.action_cost[None] + p * (c[0] + V[0]) + (1.0 - p) * (c[nxt] + V[nxt])[:, None, None]
+
+    def pair_chain(self, x: np.ndarray, y: np.ndarray, stage: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The holding-time chain of a stationary pair: expected stage cost ``r_s`` and arrival
+        probability ``q_s`` in every state (from ``s`` the chain moves to 0 with ``q_s``, else
+        to ``n(s)``)."""
+        stage = self.stage_cost() if stage is None else stage
+        r = np.einsum("si,sij,sj->s", x, stage, y)
+        q = np.einsum("si,ij,sj->s", x, self.success, y)
+        return r, q
+
     def signature(self) -> dict:
-        """What a policy must match to be played in this game (checked when loading)."""
+        """What a policy must match to be played in this game: ``N`` and the action counts."""
         return {"N": self.N, "n_controller": self.n_controller, "n_attacker": self.n_attacker}
+
+    def fingerprint(self) -> dict:
+        """Everything that defines the game: a learner's state or an equilibrium belongs to one
+        game only. Compared with :func:`fingerprint_diff`."""
+        return {
+            "N": self.N,
+            "success": self.success.tolist(),
+            "cost_controller": self.cost_controller.tolist(),
+            "cost_attacker": self.cost_attacker.tolist(),
+            "state_cost": self.state_cost.tolist(),
+            "objective": self.objective,
+            "eta": self.eta,
+            "horizon": self.horizon,
+            "force_last": self.force_last,
+        }
+
+    def __repr__(self) -> str:
+        kind = f"lam = {self.success[-1, 0]:g}, lam_a = {self.success[-1, -1]:g}" if self.success.shape == (2, 2) \
+            else f"{self.n_controller}x{self.n_attacker} success matrix"
+        obj = self.objective + (f", eta = {self.eta:g}" if self.objective == "discounted" else "") + (
+            f", horizon = {self.horizon}" if self.objective == "finite" else "")
+        return (f"SchedulingGame(N = {self.N}, {kind}, {obj}, force_last = {self.force_last}, "
+                f"bounded = {self.bounded})")
 
     def finite_state_cost(self, K: int) -> np.ndarray:
         """Time-varying state costs ``C[k, tau] = tr(M_k f^tau(P^s))`` for ``k < K`` (Theorem 1).
@@ -118,6 +190,24 @@ class SchedulingGame:
         if not np.all(np.isfinite(C)):
             raise ConfigError(f"game.N = {N} is too large: the finite-horizon cost table overflows float64")
         return C
+
+
+def fingerprint_diff(saved: dict, here: dict) -> list[str]:
+    """The keys of two game fingerprints that differ (numbers compared to 1e-9 relative)."""
+    diff = []
+    for key in sorted(set(saved) | set(here)):
+        a, b = saved.get(key), here.get(key)
+        if isinstance(a, (str, bool)) or isinstance(b, (str, bool)) or a is None or b is None:
+            same = a == b
+        else:
+            try:
+                a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+                same = a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=0.0))
+            except (TypeError, ValueError):
+                same = False
+        if not same:
+            diff.append(key)
+    return diff
 
 
 def _vector(name, value, length=None) -> np.ndarray:
@@ -259,9 +349,7 @@ def make_game(
 
 def game_from_config(game_cfg, system: LinearSystem, warn: bool = True) -> SchedulingGame:
     """Build the game from the ``game`` config group (keys as in ``conf/game/paper.yaml``)."""
-    from .system import _to_plain
-
-    g = _to_plain(game_cfg)
+    g = dict(game_cfg)
     return make_game(
         system,
         N=g.get("N", 50),

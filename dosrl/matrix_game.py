@@ -10,6 +10,8 @@ stage game of eq. (policy): ``Q(tau, nu, a)`` with the controller on the rows.
 * :func:`solve_lp` solves general ``m x n`` games exactly (to LP tolerance) with SciPy's HiGHS,
   one linear programme per game and per player.
 * :func:`solve` dispatches: 2x2 -> closed form, one row or one column -> pure, else LP.
+* :func:`solve_stage` solves the stage games of every state of G^N, with the forced pair of
+  eq. prob_Q at ``N - 1``: the one stage-game solve of the exact solver and every learner.
 
 All three return ``(value, x, y)`` as tensors of the input's dtype and device.
 """
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 from scipy.optimize import linprog
 
-__all__ = ["solve", "solve_2x2", "solve_lp", "exploitability"]
+__all__ = ["solve", "solve_2x2", "solve_lp", "solve_stage", "exploitability"]
 
 _CHUNK = 16384
 
@@ -125,6 +127,22 @@ def solve(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = torch.nn.functional.one_hot(i, m).to(Q.dtype)
         return Q[..., :, 0].amin(-1), x, torch.ones(*Q.shape[:-2], 1, dtype=Q.dtype, device=Q.device)
     return solve_lp(Q)
+
+
+def solve_stage(Q: torch.Tensor, forced: tuple[int, int] | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Values and equilibrium strategies of the stage games ``Q[s]`` of every state ``s``
+    (``Q`` is ``[N, m, n]``); with ``forced = (i, j)`` the last state plays the pair forced by
+    eq. prob_Q and is worth ``Q[N-1, i, j]``. Returns new tensors ``(V [N], x [N, m], y [N, n])``."""
+    V, x, y = solve(Q)
+    if forced is not None:
+        i, j = forced
+        V, x, y = V.clone(), x.clone(), y.clone()
+        V[-1] = Q[-1, i, j]
+        x[-1] = 0.0
+        x[-1, i] = 1.0
+        y[-1] = 0.0
+        y[-1, j] = 1.0
+    return V, x, y
 
 
 def exploitability(Q: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -30,10 +30,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from . import checks
 from .envs import ClosedLoopKernel, SchedulingKernel
 from .errors import ConfigError
 from .evaluate import evaluate_pair, rare_state_share, untruncated_value
 from .game import SchedulingGame
+from .policies import cdf_table, inverse_cdf
 
 __all__ = ["MCResult", "monte_carlo", "DEFAULT_BURN_IN"]
 
@@ -57,19 +59,14 @@ class MCResult:
     rare_state_share: float  # share of J~ from states expected < 30 visits in T steps
     predicted_cost_untruncated: float  # what an uncapped holding time costs (closed loop)
     reliable: bool  # rare_state_share <= 1%: the standard error can be trusted
+    method: str  # the sampling method that ran: fused | kernel
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
 def _cdf(policy: np.ndarray, device) -> torch.Tensor:
-    return torch.as_tensor(np.cumsum(policy, -1)[:, :-1], dtype=torch.float64, device=device).contiguous()
-
-
-def _sample(cdf: torch.Tensor, tau: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    if cdf.shape[1] == 1:  # two actions: one comparison
-        return (u > cdf[tau, 0]).long()
-    return (u.unsqueeze(-1) > cdf[tau]).sum(-1)
+    return cdf_table(torch.as_tensor(policy, dtype=torch.float64, device=device))
 
 
 def _alias_tables(probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -201,15 +198,10 @@ def monte_carlo(
     method: str = "fused",
 ) -> MCResult:
     """Average cost of ``(controller, attacker)`` over ``T`` steps on ``env`` (scheduling | closed_loop)."""
-    if env not in DEFAULT_BURN_IN:
-        raise ConfigError(f"eval.env = {env!r} is not one of {sorted(DEFAULT_BURN_IN)}")
-    for name, v in (("eval.T", T), ("eval.batch", batch)):
-        if isinstance(v, bool) or int(v) != v or int(v) < 1:
-            raise ConfigError(f"{name} = {v!r} must be an integer >= 1")
-    if burn_in is not None and (int(burn_in) != burn_in or int(burn_in) < 0):
-        raise ConfigError(f"eval.burn_in = {burn_in!r} must be an integer >= 0")
-    if method not in ("fused", "kernel"):
-        raise ConfigError(f"eval.method = {method!r} is not one of ['fused', 'kernel']")
+    checks.choice("eval.env", env, sorted(DEFAULT_BURN_IN))
+    T, batch = checks.integer("eval.T", T), checks.integer("eval.batch", batch)
+    burn_in = checks.integer("eval.burn_in", burn_in, 0, allow_none=True)
+    checks.choice("eval.method", method, ["fused", "kernel"])
     if np.asarray(controller).ndim != 2:
         raise ConfigError("Monte Carlo evaluation takes stationary [N, k] policies; a time-varying (finite-horizon) "
                           "policy is evaluated exactly by python -m dosrl")
@@ -232,8 +224,12 @@ def monte_carlo(
     n_at = torch.zeros(batch, dtype=torch.int64, device=dev)
 
     t0 = time.perf_counter()
-    fused_ok = env == "scheduling" or game.system.P0 is None
-    if method == "fused" and fused_ok:
+    if method == "fused" and env == "closed_loop" and game.system.P0 is not None:
+        # the fused closed loop applies the steady gains; a transient filter needs the kernels
+        warnings.warn("eval.method=fused cannot run the transient Kalman filter of system.P0: running "
+                      "eval.method=kernel instead (recorded as 'method' in eval.json)", stacklevel=2)
+        method = "kernel"
+    if method == "fused":
         total, (p_t, p_a) = _fused(game, controller, attacker, env, batch, steps, burn_in, tau, gen, dev)
         predicted = exact.value + (game.system.lqg_constant if env == "closed_loop" else 0.0)
     elif env == "scheduling":
@@ -241,7 +237,7 @@ def monte_carlo(
         predicted = exact.value
         for t in range(burn_in + steps):
             u = torch.rand(3, batch, generator=gen, device=dev, dtype=torch.float64)
-            a_c, a_a = kern.enforce(tau, _sample(cdf_c, tau, u[0]), _sample(cdf_a, tau, u[1]))
+            a_c, a_a = kern.enforce(tau, inverse_cdf(cdf_c, tau, u[0]), inverse_cdf(cdf_a, tau, u[1]))
             tau, cost, _ = kern.step(tau, a_c, a_a, u[2])
             if t >= burn_in:
                 total += cost
@@ -257,7 +253,7 @@ def monte_carlo(
             u = torch.rand(3, batch, generator=gen, device=dev, dtype=torch.float64)
             z = torch.randn(batch, noise_dim, generator=gen, device=dev, dtype=torch.float64)
             tau_obs = tau.clamp(max=game.N - 1)
-            a_c, a_a = _sample(cdf_c, tau_obs, u[0]), _sample(cdf_a, tau_obs, u[1])
+            a_c, a_a = inverse_cdf(cdf_c, tau_obs, u[0]), inverse_cdf(cdf_a, tau_obs, u[1])
             x, xs, xbar, tau, cost, _, a_c, a_a = loop.step(
                 x, xs, xbar, tau, k, a_c, a_a, u[2], z[:, : loop.n_x], z[:, loop.n_x:]
             )
@@ -265,7 +261,7 @@ def monte_carlo(
                 total += cost
                 n_tx += a_c != 0
                 n_at += a_a != 0
-    if not (method == "fused" and fused_ok):
+    if method == "kernel":
         measured_ = steps * batch
         p_t, p_a = float(n_tx.sum()) / measured_, float(n_at.sum()) / measured_
     seconds = time.perf_counter() - t0
@@ -300,4 +296,5 @@ def monte_carlo(
         rare_state_share=rare,
         predicted_cost_untruncated=float(untrunc),
         reliable=bool(rare <= 0.01),
+        method=method,
     )

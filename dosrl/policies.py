@@ -1,7 +1,8 @@
 """Policies for either player as TorchRL modules: tabular mixed, threshold and uniform random.
 
-A tabular policy is an ``[N, k]`` table of action probabilities indexed by the holding time
-(``[K, N, k]`` time-varying tables are played by their first step). As a
+A tabular policy is an ``[N, k]`` table of action probabilities indexed by the holding time.
+Time-varying (finite-horizon) tables ``[K, N, k]`` are refused: the environments' observations
+carry no step index for every player, and playing the first step only would be a different policy. As a
 :class:`tensordict.nn.TensorDictModule` it reads ``("<group>", "tau")`` and writes
 ``("<group>", "action")``, so it plugs into ``env.rollout`` and TorchRL collectors for either
 environment.
@@ -15,7 +16,21 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from .errors import ConfigError
 
-__all__ = ["TabularSampler", "tabular_module", "threshold_policy", "random_policy", "policy_pair_module"]
+__all__ = ["inverse_cdf", "cdf_table", "TabularSampler", "tabular_module", "threshold_policy", "random_policy",
+           "policy_pair_module"]
+
+
+def inverse_cdf(cdf: torch.Tensor, idx: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Actions drawn by inverse CDF: ``cdf`` is ``[N, k - 1]`` (each row's cumulative sums
+    without the last), ``idx`` the state of each draw and ``u`` its uniform in [0, 1)."""
+    if cdf.shape[1] == 1:  # two actions: one comparison
+        return (u > cdf[idx, 0]).long()
+    return (u.unsqueeze(-1) > cdf[idx]).sum(-1)
+
+
+def cdf_table(probs: torch.Tensor) -> torch.Tensor:
+    """The ``[N, k - 1]`` table :func:`inverse_cdf` reads, from probabilities ``[N, k]``."""
+    return probs.cumsum(-1)[:, :-1].contiguous()
 
 
 class TabularSampler(torch.nn.Module):
@@ -26,19 +41,21 @@ class TabularSampler(torch.nn.Module):
         probs = torch.as_tensor(np.asarray(probs), dtype=torch.float64)
         if probs.dim() != 2:
             raise ConfigError(f"a tabular policy is an [N, k] table of probabilities, got shape {tuple(probs.shape)}")
-        self.register_buffer("cdf", probs.cumsum(-1)[:, :-1].contiguous())
+        self.register_buffer("cdf", cdf_table(probs))
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
 
     def forward(self, tau: torch.Tensor) -> torch.Tensor:
         u = torch.rand(tau.shape, generator=self.gen, dtype=torch.float64).to(tau.device)
-        return (u.unsqueeze(-1) > self.cdf[tau]).sum(-1)
+        return inverse_cdf(self.cdf, tau, u)
 
 
 def tabular_module(probs, group: str, seed: int = 0) -> TensorDictModule:
     """The policy ``probs`` for ``group`` (``"controller"`` or ``"attacker"``) as a module."""
     probs = np.asarray(probs)
     if probs.ndim == 3:
-        probs = probs[0]
+        raise ConfigError(f"the {group} policy is time-varying (shape {probs.shape}, a finite-horizon solution): "
+                          "tabular modules play stationary [N, k] policies; evaluate it exactly with "
+                          "dosrl.evaluate.policy_summary")
     return TensorDictModule(TabularSampler(probs, seed), in_keys=[(group, "tau")], out_keys=[(group, "action")])
 
 

@@ -1,6 +1,6 @@
 """The plant, its LQR controller and its Kalman filter (Sections 2 and 3 of the paper).
 
-Conventions (see ``shared/paper/NOTES.md``):
+Conventions (see ``docs/model.md``):
 
 * ``x+ = A x + B u + w``, ``y = C x + v``, ``w ~ N(0, Q)``, ``v ~ N(0, R)``; stage cost
   ``x'Wx + u'Uu``.
@@ -17,10 +17,11 @@ Riccati map to convergence by hand.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import control
+import numpy as np
 
 from .errors import ConfigError
-import numpy as np
 
 __all__ = [
     "LinearSystem",
@@ -31,6 +32,7 @@ __all__ = [
     "kalman_posterior_sequence",
     "finite_horizon_riccati",
     "condition20_threshold",
+    "system_from_config",
 ]
 
 _MATRICES = ("A", "B", "C", "Q", "R", "W", "U")
@@ -135,6 +137,11 @@ class LinearSystem:
     def f(self, X: np.ndarray) -> np.ndarray:
         return lyapunov_map(self.A, self.Q, X)
 
+    def __repr__(self) -> str:
+        return (f"LinearSystem(n_x = {self.n_x}, n_u = {self.B.shape[1]}, n_y = {self.C.shape[0]}, "
+                f"rho(A) = {self.rho:.4g}, tr(SQ) = {self.lqg_constant:.4g}"
+                + (", transient filter from P0" if self.P0 is not None else "") + ")")
+
 
 def make_system(
     A,
@@ -206,24 +213,11 @@ def make_system(
 
 
 def system_from_config(cfg) -> LinearSystem:
-    """Build a system from a mapping with keys ``A, B, C, Q, R, W, U`` (and optional ``P0``)."""
-    get = (lambda k: cfg.get(k)) if hasattr(cfg, "get") else (lambda k: getattr(cfg, k, None))
-    missing = [k for k in _MATRICES if get(k) is None]
+    """Build a system from a plain mapping with keys ``A, B, C, Q, R, W, U`` (and optional ``P0``)."""
+    missing = [k for k in _MATRICES if cfg.get(k) is None]
     if missing:
         raise ConfigError(f"system.{missing[0]} is missing: a system needs A, B, C, Q, R, W, U")
-    vals = [_to_plain(get(k)) for k in _MATRICES]
-    return make_system(*vals, P0=_to_plain(get("P0")))
-
-
-def _to_plain(v):
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(v):
-            return OmegaConf.to_container(v, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return v
+    return make_system(*(cfg.get(k) for k in _MATRICES), P0=cfg.get("P0"))
 
 
 def cost_table(system: LinearSystem, N: int, M: np.ndarray | None = None, P_start: np.ndarray | None = None) -> np.ndarray:

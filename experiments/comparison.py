@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warnings
 
-from dosrl.app import build, compose
+from dosrl.config import build_model
 from dosrl.checkpoint import load_checkpoint
 from dosrl.envs import SchedulingGameEnv
 from dosrl.evaluate import best_response, evaluate_pair
@@ -34,7 +34,7 @@ def comparison_rows(sweep_rows, overrides=(), settings=ATTACKER) -> list[dict]:
     for k, r in enumerate(sweep_rows):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            _, game = build(compose([*overrides, f"game.lam_a={r['lam_a']}"]))
+            _, game = build_model([*overrides, f"game.lam_a={r['lam_a']}"])
         learned = load_checkpoint(r["_checkpoint"])["controller"].numpy()
         row = {"lam_a": r["lam_a"], "exact_value": r["exact_value"]}
         row["nash_q"] = adaptive_cost(game, learned, seed=k, settings=settings)

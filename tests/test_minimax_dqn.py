@@ -13,7 +13,7 @@ from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
 from dosrl.game import make_game
 from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN
-from dosrl.solvers.nash_q import stage_solve
+from dosrl.solvers.exact import solve_stationary
 
 from .test_cli import run_dosrl
 
@@ -34,9 +34,12 @@ def train(env, settings):
 
 def test_short_training_reaches_the_equilibrium_of_an_easy_game(easy_game):
     learner = train(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**SMALL))
-    _, x, y = learner.tables()
-    nc = nash_conv(easy_game, x.numpy(), y.numpy())["nash_conv"]
-    assert nc <= 0.01 * 486.96  # stated: NashConv within 1% of the exact value (486.96)
+    x, y = learner.policy()
+    exact = solve_stationary(easy_game).value
+    assert nash_conv(easy_game, x, y)["nash_conv"] <= 0.01 * exact  # NashConv within 1% of the exact value
+    # the learner's level estimate rho is the one-step RVI level at tau = 0: J~ at the fixed point
+    assert learner.rho == pytest.approx(exact, rel=0.02)
+    assert learner.value_estimate == pytest.approx(exact, rel=0.02)
 
 
 def test_stage_matrix_of_the_network(easy_game):
@@ -57,7 +60,7 @@ def test_stage_matrix_of_the_network(easy_game):
     with torch.no_grad():
         Q = loss.matrices(torch.tensor([5]), target=True)[0]
     torch.testing.assert_close(Q, mu + 2.0 * bias.double().view(2, 2))
-    V, _, _ = stage_solve(Q.unsqueeze(0), None)
+    V, _, _ = matrix_game.solve_stage(Q.unsqueeze(0), None)
     assert float(V[0]) == pytest.approx(mu + 2.0 * 13.0 / 5.0)  # the mixed value of [[3, 1], [2, 5]]
 
 

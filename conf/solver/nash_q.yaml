@@ -1,8 +1,8 @@
 # Tabular Nash-Q (minimax-Q), model-free, vectorised over `batch` environments.
 name: nash_q
-objective: average        # average (RVI: c + V(s') - V(0)) | discounted (c + eta V(s') - V(0)) | discounted_plain
-eta: null                 # discount for the discounted objectives; null: game.eta
-steps: 300000000          # env-steps budget (about 20-30 s at 1.5e7 steps/s on 2 cores)
+objective: null           # null: game.objective | average (RVI: c + V(s') - V(0)) | discounted (c + eta V(s') - V(0)) | discounted_plain
+eta: null                 # must be null or game.eta: the learned pair is judged under game.eta
+steps: 300000000          # env-steps budget (about 30-40 s on 2 cores)
 batch: 100000             # parallel environments
 omega: 0.7                # step size 1 / n^omega per (state, joint action)
 eps_start: 0.2            # uniform exploration, decaying linearly (GLIE) ...
@@ -12,5 +12,7 @@ reset_prob: 0.1           # exploring restarts: reach the rarely visited deep ho
 seed: 0
 eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
 checkpoint_every: 100000000
-resume: null              # path of a nash_q checkpoint to continue
+time_limit: null          # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
+monitor_exact: true       # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)
+resume: null              # path of a nash_q checkpoint to continue (same game and settings; steps may grow)
 progress: true

@@ -7,9 +7,10 @@
 
 The stationary objectives use strategy iteration on the Shapley operator: each iteration
 evaluates a stationary pair exactly (one ``O(N)`` banded solve, see :mod:`dosrl.evaluate`) and
-re-solves the stage games
+re-solves the stage games of the Shapley operator (eq. policy,
+:meth:`~dosrl.game.SchedulingGame.shapley`)
 
-    Q_s(i, j) = r(s, i, j) + eta (1 - p_ij) u_{n(s)}          (Shapley operator, eq. policy)
+    Q_s(i, j) = r(s, i, j) + eta (1 - p_ij) u_{n(s)}
 
 until the Shapley residual vanishes (Pollatschek-Avi-Itzhak, with Hoffman-Karp as the
 safeguard: there the controller's reply is an MDP solved by Howard's policy iteration). Unlike relative value iteration this needs no
@@ -25,13 +26,14 @@ import numpy as np
 import torch
 
 from .. import matrix_game
-from ..evaluate import chain_values, forced_mask, mdp_policy_iteration, objective_eta, _finite_q
+from ..evaluate import chain_values, mdp_policy_iteration, objective_eta
 from ..game import SchedulingGame
+from ..system import finite_horizon_riccati
 
-__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "stage_games"]
+__all__ = ["Solution", "solve", "solve_stationary", "solve_finite"]
 
 
-@dataclass
+@dataclass(repr=False)
 class Solution:
     """An equilibrium: policies ``[N, k]`` (``[K, N, k]`` for a finite horizon) and its value."""
 
@@ -45,21 +47,17 @@ class Solution:
     solve_s: float = 0.0
     extra: dict = field(default_factory=dict)
 
-
-def stage_games(game: SchedulingGame, u: np.ndarray, eta: float, stage: np.ndarray | None = None) -> np.ndarray:
-    """``Q[s, i, j] = r(s, i, j) + eta (1 - p_ij) u_{n(s)}`` (``u_0 = 0`` drops the arrival term)."""
-    stage = game.stage_cost() if stage is None else stage
-    return stage + eta * (1.0 - game.success)[None] * u[game.next_state][:, None, None]
+    def __repr__(self) -> str:
+        shape = "x".join(str(d) for d in self.controller.shape[:-1])
+        return (f"Solution({self.objective}, value = {self.value:.6g}, policies over {shape} "
+                f"{'(step, state)' if self.controller.ndim == 3 else 'states'}, iterations = {self.iterations}, "
+                f"solve_s = {self.solve_s:.3g})")
 
 
 def _solve_stage(game: SchedulingGame, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    val, x, y = matrix_game.solve(torch.from_numpy(Q))
-    val, x, y = val.numpy().copy(), x.numpy().copy(), y.numpy().copy()
-    if game.forced is not None:
-        i, j = game.forced
-        val[-1] = Q[-1, i, j]
-        x[-1], y[-1] = np.eye(game.n_controller)[i], np.eye(game.n_attacker)[j]
-    return val, x, y
+    """The stage games of every state in numpy, forced pair at ``N - 1`` (eq. prob_Q)."""
+    val, x, y = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)
+    return val.numpy(), x.numpy(), y.numpy()
 
 
 def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float = 1e-11, max_iter: int = 500) -> Solution:
@@ -73,19 +71,18 @@ def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float 
     t0 = time.perf_counter()
     stage = game.stage_cost()
     p = game.success
-    mask_c = forced_mask(game, "controller")
+    mask_c = game.allowed_actions("controller")
     _, x, y = _solve_stage(game, stage)  # myopic start (u = 0)
     a_c = None
     method, best, stalls = "pai", np.inf, 0
     residual = np.inf
     for it in range(1, max_iter + 1):
         if method == "pai":
-            r = np.einsum("si,sij,sj->s", x, stage, y)
-            W, u = chain_values(r, np.einsum("si,ij,sj->s", x, p, y), eta)
+            W, u = chain_values(*game.pair_chain(x, y, stage), eta)
         else:  # Hoffman-Karp: the controller best-responds exactly to the attacker's y
             cost_c = np.einsum("sij,sj->si", stage, y)
             W, u, a_c = mdp_policy_iteration(cost_c, y @ p.T, eta=eta, maximise=False, mask=mask_c, init=a_c)
-        val, x, y = _solve_stage(game, stage_games(game, u, eta, stage))
+        val, x, y = _solve_stage(game, game.shapley(u, eta, stage))
         residual = float(np.max(np.abs(val - (u + W)) / (np.abs(u) + abs(W) + 1.0)))
         if residual <= tol:
             break
@@ -96,8 +93,7 @@ def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float 
     else:
         raise RuntimeError(f"strategy iteration did not reach residual {tol} in {max_iter} iterations ({residual:.3g})")
     # The stage games' equilibrium at the fixed point, evaluated exactly.
-    r = np.einsum("si,sij,sj->s", x, stage, y)
-    value, u = chain_values(r, np.einsum("si,ij,sj->s", x, p, y), eta)
+    value, u = chain_values(*game.pair_chain(x, y, stage), eta)
     return Solution(
         objective="average" if eta == 1.0 else "discounted",
         value=value,
@@ -118,8 +114,6 @@ def solve_finite(game: SchedulingGame, horizon: int | None = None) -> Solution:
     policies are time-varying, ``[K, N, k]``. ``extra`` holds the LQG constant
     ``sum_k tr(S_{k+1} Q) / K`` and the state-cost table used.
     """
-    from ..system import finite_horizon_riccati
-
     K = int(horizon if horizon is not None else game.horizon)
     t0 = time.perf_counter()
     C = game.finite_state_cost(K)
@@ -127,8 +121,7 @@ def solve_finite(game: SchedulingGame, horizon: int | None = None) -> Solution:
     xs, ys = np.empty((K, N, m)), np.empty((K, N, n))
     V = np.zeros(N)
     for k in range(K - 1, -1, -1):
-        Q = _finite_q(game, C[k], V)
-        V, xs[k], ys[k] = _solve_stage(game, Q)
+        V, xs[k], ys[k] = _solve_stage(game, game.finite_shapley(C[k], V))
     S, _, _ = finite_horizon_riccati(game.system, K)
     lqg = float(np.einsum("kab,ba->", S[1:], game.system.Q)) / K
     return Solution(
@@ -147,15 +140,3 @@ def solve(game: SchedulingGame) -> Solution:
     if game.objective == "finite":
         return solve_finite(game)
     return solve_stationary(game)
-
-
-def run(cfg, game: SchedulingGame, out_dir) -> tuple[Solution, dict]:
-    """``solver=exact`` for ``python -m dosrl``."""
-    scfg = cfg.solver
-    if game.objective == "finite":
-        sol = solve_finite(game)
-        extra = {"lqg_constant": sol.extra["lqg_constant"], "horizon": game.horizon}
-    else:
-        sol = solve_stationary(game, tol=float(scfg.get("tol", 1e-11)), max_iter=int(scfg.get("max_iter", 500)))
-        extra = {"iterations": sol.iterations, "residual": sol.residual, "method": sol.extra["method"]}
-    return sol, extra

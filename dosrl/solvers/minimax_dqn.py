@@ -62,9 +62,9 @@ them).
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictParams
 from tensordict.nn import TensorDictModule
@@ -74,11 +74,11 @@ from torchrl.modules import MLP
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import HardUpdate
 
-from .. import matrix_game
+from .. import checks, matrix_game
 from ..errors import ConfigError
-from .nash_q import _forced_from_masks, sample_actions, stage_solve
+from .learning import LearnerSettings, exploring_restarts, forced_from_masks, linear_epsilon, sample_actions
 
-__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "run", "features", "retrace_returns"]
+__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "features", "retrace_returns"]
 
 VARIANTS = ("average", "discounted", "double")
 REGRESSIONS = ("cells", "minibatch")
@@ -86,12 +86,13 @@ RHO_PRIOR = 10.0  # pseudo-samples of the target network's Q'(0, a) in the estim
 
 
 @dataclass
-class DQNSettings:
-    """All of minimax-DQN's settings (``conf/solver/minimax_dqn.yaml``)."""
+class DQNSettings(LearnerSettings):
+    """All of minimax-DQN's settings; the defaults are those of ``conf/solver/minimax_dqn.yaml``
+    (a test keeps the two equal)."""
 
     variant: str = "average"
     eta: float = 1.0 - 1e-8
-    steps: int = 50_000_000  # env steps (all parallel environments)
+    steps: int = 10_000_000  # env steps (all parallel environments)
     n_envs: int = 1024
     buffer_size: int = 4_194_304  # transitions; the storage is [buffer_size // n_envs, n_envs]
     regression: str = "cells"  # cells: exact least squares on every stored target | minibatch: sampled transitions
@@ -105,7 +106,7 @@ class DQNSettings:
     fourier: int = 12  # Fourier features of log(1 + tau)
     eps_start: float = 0.3  # exploration of the most exploring environment ...
     eps_end: float = 0.02  # ... decaying linearly to this ...
-    eps_decay_steps: int = 20_000_000  # ... over this many env steps
+    eps_decay_steps: int = 5_000_000  # ... over this many env steps
     eps_alpha: float = 1.0  # environment i of E explores with eps^(1 + eps_alpha i / (E - 1)) (Ape-X)
     reset_prob: float = 0.01  # exploring restarts (they also cut the traces)
     buckets: int = 48
@@ -115,49 +116,28 @@ class DQNSettings:
     seed: int = 0
 
     def validate(self) -> "DQNSettings":
-        if self.variant not in VARIANTS:
-            raise ConfigError(f"solver.variant = {self.variant!r} is not one of {list(VARIANTS)}")
-        if self.regression not in REGRESSIONS:
-            raise ConfigError(f"solver.regression = {self.regression!r} is not one of {list(REGRESSIONS)}")
-        if self.variant == "discounted" and not 0.0 < self.eta < 1.0:
-            raise ConfigError(f"solver.eta = {self.eta} is outside the allowed range (0, 1)")
+        checks.choice("solver.variant", self.variant, VARIANTS)
+        checks.choice("solver.regression", self.regression, REGRESSIONS)
+        if self.variant == "discounted":
+            self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
         for name in ("steps", "n_envs", "buffer_size", "batch_size", "updates_per_iter", "target_every", "hidden",
-                     "depth", "fourier", "eps_decay_steps", "buckets"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or int(v) < 1:
-                raise ConfigError(f"solver.{name} = {v!r} must be an integer >= 1")
-            setattr(self, name, int(v))
-        if self.buckets < 2:
-            raise ConfigError(f"solver.buckets = {self.buckets} must be >= 2")
-        if self.warmup_steps < 0:
-            raise ConfigError(f"solver.warmup_steps = {self.warmup_steps} must be >= 0")
-        if not self.lr > 0:
-            raise ConfigError(f"solver.lr = {self.lr} must be positive")
+                     "depth", "fourier", "eps_decay_steps"):
+            setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
+        self.buckets = checks.integer("solver.buckets", self.buckets, 2)
+        self.warmup_steps = checks.integer("solver.warmup_steps", self.warmup_steps, 0)
+        self.seed = checks.integer("solver.seed", self.seed, 0)
+        self.lr = checks.number("solver.lr", self.lr, 0.0, low_open=True)
+        self.grad_clip = checks.number("solver.grad_clip", self.grad_clip, 0.0, low_open=True)
+        self.eps_alpha = checks.number("solver.eps_alpha", self.eps_alpha, 0.0)
+        self.policy_average = checks.number("solver.policy_average", self.policy_average, 0.0, 1.0, low_open=True)
+        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
+            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
         if self.buffer_size < 2 * self.n_envs:
             raise ConfigError(f"solver.buffer_size = {self.buffer_size} must hold at least two steps of all "
                               f"solver.n_envs = {self.n_envs} environments (>= {2 * self.n_envs})")
-        if not 0.0 < self.policy_average <= 1.0:
-            raise ConfigError(f"solver.policy_average = {self.policy_average} is outside the allowed range (0, 1]")
-        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"solver.{name} = {getattr(self, name)} is outside the allowed range [0, 1]")
-        if not self.eps_alpha >= 0:
-            raise ConfigError(f"solver.eps_alpha = {self.eps_alpha} must be >= 0")
-        if not self.grad_clip > 0:
-            raise ConfigError(f"solver.grad_clip = {self.grad_clip} must be positive")
         return self
-
-    @classmethod
-    def from_config(cls, scfg, game) -> "DQNSettings":
-        kw = {k: scfg[k] for k in scfg if k in cls.__dataclass_fields__}
-        for k in ("lr", "trace_lambda", "policy_average", "eta", "eps_start", "eps_end", "eps_alpha", "reset_prob", "grad_clip"):
-            if k in kw and kw[k] is not None:
-                kw[k] = float(kw[k])
-        if kw.get("eta") is None:
-            kw["eta"] = game.eta
-        return cls(**kw).validate()
 
 
 def features(tau: torch.Tensor, N: int, k: int) -> torch.Tensor:
@@ -272,7 +252,7 @@ class MinimaxDQN:
         self.device = torch.device(device)
         N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
         self.N, self.shape = N, (m, n)
-        self.forced = _forced_from_masks(*self.sampler.masks())
+        self.forced = forced_from_masks(*self.sampler.masks())
         self.eta = s.eta if s.variant == "discounted" else 1.0
         # a spread of exploration rates: exploring environments cover the cells, the others give
         # long traces (exploratory actions cut the Retrace traces)
@@ -301,9 +281,10 @@ class MinimaxDQN:
         self.Q_avg = None
         self.last_loss = float("nan")
         Q = self.matrices()
-        solved = stage_solve(Q, self.forced)
+        solved = matrix_game.solve_stage(Q, self.forced)
         self._set_target_tables(Q, solved)
         self.refresh(Q, solved)
+        self._returned = None  # the returned pair's stage solution, cached per target update
 
     # -- policies --------------------------------------------------------------------------------
     def matrices(self, target: bool = False) -> torch.Tensor:
@@ -311,10 +292,34 @@ class MinimaxDQN:
         with torch.no_grad():
             return self.loss.matrices(torch.arange(self.N, device=self.device), target=target)
 
+    def returned_q(self) -> torch.Tensor:
+        """The ``Q`` whose stage equilibria are the learned policy: the Polyak average of the
+        online network's ``Q`` over the target updates (the online network before the first)."""
+        return self.Q_avg if self.Q_avg is not None else self.matrices()
+
     def tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The learned policy: stage values and equilibria at every state ``0..N-1`` (a tabular pair)
-        of the Polyak average of the online network's ``Q`` over the target updates."""
-        return stage_solve(self.Q_avg if self.Q_avg is not None else self.matrices(), self.forced)
+        of :meth:`returned_q`."""
+        if self._returned is None or self.Q_avg is None:
+            self._returned = matrix_game.solve_stage(self.returned_q(), self.forced)
+        return self._returned
+
+    def policy(self) -> tuple[np.ndarray, np.ndarray]:
+        _, x, y = self.tables()
+        return x.cpu().numpy().copy(), y.cpu().numpy().copy()
+
+    def stage_values(self) -> np.ndarray:
+        return self.returned_q().cpu().numpy().copy()
+
+    def diagnostics(self) -> dict:
+        return {
+            "train/loss": self.last_loss,
+            "train/value_estimate": self.value_estimate,
+            "train/rho": self.rho,
+            "train/target_updates": self.target_updates,
+            "train/grad_steps": self.grad_steps,
+            "train/epsilon": self.epsilon(),
+        }
 
     def refresh(self, Q: torch.Tensor, solved) -> None:
         """The behaviour policy's tables from the online network's ``Q`` and its stage solution
@@ -323,6 +328,7 @@ class MinimaxDQN:
         if self.target_updates > 0:
             a = self.settings.policy_average
             self.Q_avg = Q.clone() if self.Q_avg is None else self.Q_avg.lerp_(Q, a)
+            self._returned = None
 
     def _set_target_tables(self, Q: torch.Tensor, solved) -> None:
         """``Q'``, ``V'`` and the target policy at every holding time for the iteration that starts,
@@ -338,13 +344,14 @@ class MinimaxDQN:
 
     @property
     def value_estimate(self) -> float:
-        """``V(0)`` of the behaviour tables: ``J~`` (RVI), or ``(2 - eta) V(0)`` for the discounted variant."""
-        v = float(self.V[0])
+        """``V(0)`` of the returned (averaged) ``Q``: ``J~`` (RVI), or ``(2 - eta) V(0)`` for the
+        discounted variant."""
+        v = float(self.tables()[0][0])
         return (2.0 - self.settings.eta) * v if self.settings.variant == "discounted" else v
 
     def epsilon(self) -> float:
         s = self.settings
-        return s.eps_start + min(1.0, self.env_steps / s.eps_decay_steps) * (s.eps_end - s.eps_start)
+        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
 
     def behaviour_prob(self, tau, a_c, a_a, eps: torch.Tensor) -> torch.Tensor:
         """``mu(a_c, a_a | tau)`` of the epsilon-mixed behaviour pair (1 where the pair is forced)."""
@@ -420,7 +427,7 @@ class MinimaxDQN:
         """One fitted minimax-Q iteration ends: freeze the online network as the target, rebuild
         the target tables, the level, the targets and their statistics, and the behaviour policy."""
         Q = self.matrices()  # solved once: for the target tables and the behaviour policy
-        solved = stage_solve(Q, self.forced)
+        solved = matrix_game.solve_stage(Q, self.forced)
         self._set_target_tables(Q, solved)
         self.updater.step()
         self.recompute_targets()
@@ -435,14 +442,7 @@ class MinimaxDQN:
         a_c, a_a = sample_actions(self.x, tau, eps, self.gen), sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         mu = self.behaviour_prob(tau, a_c, a_a, eps)
-        if s.reset_prob > 0:
-            u = torch.rand(tau.shape, generator=self.gen, device=self.device, dtype=torch.float64)
-            fresh = torch.randint(0, self.N, tau.shape, generator=self.gen, device=self.device)
-            restart = u < s.reset_prob
-            self.tau = torch.where(restart, fresh, tau_next)
-        else:
-            restart = torch.zeros_like(tau, dtype=torch.bool)
-            self.tau = tau_next
+        self.tau, restart = exploring_restarts(tau_next, s.reset_prob, self.N, self.gen)
         step = TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next, "mu": mu,
                            "cont": (~restart).double(), "target": self.one_step_targets(cost, tau_next)},
                           batch_size=tau.shape)
@@ -483,17 +483,18 @@ class MinimaxDQN:
             "behaviour": (self.V.cpu().clone(), self.x.cpu().clone(), self.y.cpu().clone()),
             "target_tables": tuple(t.cpu().clone() for t in (self.Qt, self.Vt, self.xt, self.yt)),
             "Q_avg": None if self.Q_avg is None else self.Q_avg.cpu().clone(),
-            "cells": None if self.cells is None else self.cells.cpu().clone(),
-            "settings": asdict(self.settings),
+            # plain tensors only: checkpoints are loaded with torch.load(weights_only=True)
+            "cells": None if self.cells is None else {k: v.cpu().clone() for k, v in self.cells.items()},
+            "settings": self.settings.as_dict(),
             "shape": (self.N, *self.shape),
         }
 
     def load_state_dict(self, state: dict) -> None:
         if tuple(state["shape"]) != (self.N, *self.shape):
-            raise ConfigError(f"the minimax-DQN state was learned on a game of shape {tuple(state['shape'])}")
+            raise ValueError(f"the minimax-DQN state was learned on a game of shape {tuple(state['shape'])}")
         own = self.loss.state_dict(keep_vars=True)
         if set(own) != set(state["loss_module"]):
-            raise ConfigError("the minimax-DQN checkpoint does not match this network's architecture")
+            raise ValueError("the minimax-DQN checkpoint does not match this network's architecture")
         with torch.no_grad():  # copy in place: the optimiser holds these very tensors
             for k, v in state["loss_module"].items():
                 own[k].copy_(v)
@@ -515,50 +516,6 @@ class MinimaxDQN:
         self.V, self.x, self.y = (t.to(self.device) for t in state["behaviour"])
         self.Qt, self.Vt, self.xt, self.yt = (t.to(self.device) for t in state["target_tables"])
         self.Q_avg = None if state["Q_avg"] is None else state["Q_avg"].to(self.device)
-        self.cells = None if state["cells"] is None else state["cells"].to(self.device)
-
-
-def run(cfg, game, out_dir):
-    """``solver=minimax_dqn`` for ``python -m dosrl``."""
-    from .monitor import TrainingRun
-
-    settings = DQNSettings.from_config(cfg.solver, game)
-    tr = TrainingRun(cfg, game, out_dir, "minimax_dqn", lambda env, dev: MinimaxDQN(env, settings, device=dev),
-                     settings.steps, eval_every=1_000_000, checkpoint_every=10_000_000)
-    learner, mon = tr.learner, tr.mon
-    include_buffer = bool(cfg.solver.get("checkpoint_buffer", True))
-
-    def save():
-        st = learner.state_dict()
-        if not include_buffer:
-            st.pop("buffer")
-        _, x, y = learner.tables()  # the checkpoint's policy
-        tr.save(st, x.cpu().numpy(), y.cpu().numpy())
-
-    t0 = time.perf_counter()
-    g0 = learner.grad_steps
-    while learner.env_steps < settings.steps:
-        learner.update()
-        if tr.eval_due():
-            rate = mon.advance(learner.env_steps)
-            _, xe, ye = learner.tables()
-            m = mon.evaluate(learner.env_steps, xe.cpu().numpy(), ye.cpu().numpy(), {
-                "train/loss": learner.last_loss,
-                "train/value_estimate": learner.value_estimate,
-                "train/rho": learner.rho,
-                "train/target_updates": learner.target_updates,
-                "train/epsilon": learner.epsilon(),
-                "train/env_steps_per_s": rate,
-                "train/grad_steps_per_s": (learner.grad_steps - g0) / max(time.perf_counter() - t0, 1e-9),
-            })
-            mon.bar.set_postfix(loss=f"{learner.last_loss:.3g}", value=f"{learner.value_estimate:.4g}",
-                                nash_conv=f"{m['exact/nash_conv']:.3g}")
-        if tr.checkpoint_due():
-            save()
-    train_s = time.perf_counter() - t0
-    save()
-    mon.close()
-    _, x, y = learner.tables()
-    return tr.result(x.cpu().numpy(), y.cpu().numpy(), train_s, grad_steps=learner.grad_steps,
-                     grad_steps_per_s=(learner.grad_steps - g0) / max(train_s, 1e-9), variant=settings.variant,
-                     target_updates=learner.target_updates)
+        self.cells = None if state["cells"] is None else TensorDict(
+            {k: v.to(self.device) for k, v in state["cells"].items()}, batch_size=state["cells"]["tau"].shape)
+        self._returned = None

@@ -1,0 +1,13 @@
+"""The command layer: Hydra entry points on top of the library.
+
+* :mod:`.solve` — ``python -m dosrl`` (and the ``dosrl`` console script): config -> system ->
+  game -> solver -> policy -> ``summary.json``, checkpoint and report;
+* :mod:`.evaluate` — ``python -m dosrl.evaluate``: Monte Carlo scoring of checkpoints and policies;
+* :mod:`.training` — the one training loop every learner runs under (time and step budgets,
+  resuming, checkpoints, the optional exact reference);
+* :mod:`.monitor` — TensorBoard (scalars and labelled figures) and the progress bar;
+* :mod:`.report` — summaries, the console reports and atomic output files;
+* :mod:`.hydra_config` — composing ``conf/``, run directories, refusing bad input cleanly.
+
+Nothing in the library imports this package.
+"""

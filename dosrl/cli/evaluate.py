@@ -1,0 +1,172 @@
+"""``python -m dosrl.evaluate``: Monte Carlo scoring of a checkpoint or a policy, with the exact
+prediction beside it.
+
+    python -m dosrl.evaluate checkpoint=outputs/DATE/TIME/policy.pt eval.env=closed_loop
+    python -m dosrl.evaluate policy=threshold policy.controller=3 policy.attacker=5
+    python -m dosrl.evaluate checkpoint=... eval.attacker=q_learning     # the attacker learns its reply
+
+A checkpoint is scored on its own game, rebuilt from the resolved config stored in it and
+checked against its fingerprint; ``system.*``/``game.*`` overrides on this command line move it
+to another game (whose policies must still fit).
+"""
+
+from __future__ import annotations
+
+import time
+
+import hydra
+from omegaconf import DictConfig
+
+from ..checkpoint import CheckpointError, check_fingerprint, check_signature, load_checkpoint
+from ..config import MODEL_GROUPS, model_from_config
+from ..envs import SchedulingGameEnv
+from ..errors import ConfigError
+from ..evaluate import best_response, evaluate_pair, nash_conv
+from ..montecarlo import monte_carlo
+from ..policies import random_policy, threshold_policy
+from ..solvers.nash_q import NashQSettings, QLearningAttacker
+from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
+from .report import format_eval, write_outputs
+
+__all__ = ["evaluate_command", "mc_report", "model_of_checkpoint", "main"]
+
+ATTACKERS = ("policy", "best_response", "q_learning")
+
+
+def _model_overrides(overrides: list[str]) -> list[str]:
+    """The overrides of a command line that change the model (system and game)."""
+    return [o for o in overrides if o.lstrip("+~").split("=", 1)[0].split(".", 1)[0] in MODEL_GROUPS]
+
+
+def model_of_checkpoint(data: dict, cfg: DictConfig, path: str):
+    """The system and game a checkpoint was made on (its stored resolved config), with this
+    command line's system/game overrides applied on top; without overrides the rebuilt game
+    must match the checkpoint's fingerprint."""
+    saved = data.get("config") or {}
+    if not all(isinstance(saved.get(g), dict) for g in MODEL_GROUPS):
+        raise CheckpointError(f"checkpoint {path} holds no resolved config to rebuild its game from")
+    model = {g: dict(saved[g]) for g in MODEL_GROUPS}
+    overrides = _model_overrides(task_overrides())
+    here = {g: plain(cfg[g]) for g in MODEL_GROUPS}
+    for o in overrides:
+        key = o.lstrip("+~").split("=", 1)[0]
+        group, _, sub = key.partition(".")
+        if not sub:  # a group override (game=multilevel): this command line's whole section
+            model[group] = dict(here[group])
+        elif o.startswith("~"):
+            model[group].pop(sub.split(".", 1)[0], None)
+        else:
+            top = sub.split(".", 1)[0]
+            model[group][top] = here[group].get(top)
+    system, game = model_from_config(model)
+    if overrides:
+        check_signature(data, game, f"checkpoint {path}")
+    else:
+        check_fingerprint(data, game, f"checkpoint {path}")
+    return system, game
+
+
+def _policies_for(cfg, game, data: dict | None):
+    """(controller, attacker, source) from the loaded ``checkpoint=`` (``data``) or ``policy=``."""
+    pol = cfg.get("policy")
+    if data is not None:
+        x, y = data["controller"].numpy(), data["attacker"].numpy()
+        if x.ndim != 2:
+            raise ConfigError(f"checkpoint {cfg.checkpoint} holds a time-varying (finite-horizon) policy; "
+                              "Monte Carlo evaluation takes stationary policies")
+        return x, y, f"checkpoint {cfg.checkpoint}"
+    if not pol:
+        raise ConfigError("nothing to evaluate: give checkpoint=PATH or policy=threshold|random")
+    N, m, n = game.N, game.n_controller, game.n_attacker
+    if pol.name == "threshold":
+        own = cfg.eval.get("attacker", "policy") == "policy"
+        return (threshold_policy(N, m, pol.controller), threshold_policy(N, n, pol.attacker),
+                f"thresholds (controller {pol.controller}" + (f", attacker {pol.attacker})" if own else ")"))
+    if pol.name == "random":
+        return random_policy(N, m), random_policy(N, n), "uniform random"
+    raise ConfigError(f"policy = {pol.name!r} is not one of ['threshold', 'random']")
+
+
+def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacker="policy") -> dict:
+    """Monte Carlo score of a pair with its exact prediction: the contents of ``eval.json``."""
+    ev_cfg = plain(ev_cfg)
+    res = monte_carlo(
+        game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
+        batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"),
+        device=device, method=str(ev_cfg.get("method", "fused")),
+    )
+    out = res.as_dict()
+    out.update({
+        "nash_conv": nash,
+        "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
+        "attacker": attacker,
+        "policy": source,
+        "T": int(ev_cfg.get("T", 1_000_000)),
+        "seed": int(ev_cfg.get("seed", 0)),
+        "N": game.N,
+        "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
+    })
+    return out
+
+
+def adaptive_attacker_run(cfg, game, controller, source: str) -> dict:
+    """``eval.attacker=q_learning``: the controller's policy against an attacker that learns its
+    reply by RVI Q-learning (model-free), scored by Monte Carlo and exactly."""
+    ev_cfg = plain(cfg.eval)
+    device = str(cfg.get("device", "cpu"))
+    settings = NashQSettings.from_config(ev_cfg.get("q_learning") or {})
+    env = SchedulingGameEnv(game, device=device, seed=int(ev_cfg.get("seed", 0)) + 7)
+    learner = QLearningAttacker(env, controller, settings, device=device)
+    t0 = time.perf_counter()
+    while learner.env_steps < settings.steps:
+        learner.update()
+    learn_s = time.perf_counter() - t0
+    out = mc_report(game, controller, learner.policy(), ev_cfg, source + ", attacker: Q-learning", None,
+                    device=device, attacker="q_learning")
+    br_value, _ = best_response(game, controller, "attacker", eta=1.0)
+    learned_value = out["exact_value"]  # the controller against the attacker's learned policy
+    out.update({
+        "best_response_value": br_value,
+        "attacker_shortfall": (br_value - learned_value) / abs(br_value),
+        "q_learning_steps": learner.env_steps,
+        "q_learning_s": learn_s,
+    })
+    write_outputs(run_dir(), out, "eval.json")
+    print(format_eval(out), flush=True)
+    print(f"  learned attacker reaches {learned_value:.6g} of the exact best response {br_value:.6g}", flush=True)
+    print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
+    return out
+
+
+@guarded
+def evaluate_command(cfg: DictConfig) -> dict:
+    if cfg.get("checkpoint") and cfg.get("policy"):
+        raise ConfigError("give either checkpoint=PATH or policy=threshold|random, not both")
+    mode = str(cfg.eval.attacker)
+    if mode not in ATTACKERS:
+        raise ConfigError(f"eval.attacker = {mode!r} is not one of {list(ATTACKERS)}")
+    data = load_checkpoint(cfg.checkpoint) if cfg.get("checkpoint") else None
+    system, game = model_of_checkpoint(data, cfg, cfg.checkpoint) if data is not None else build(cfg)
+    x, y, source = _policies_for(cfg, game, data)
+    nash = None
+    if mode == "policy":
+        nash = nash_conv(game, x, y, eta=1.0)["nash_conv"]
+    elif mode == "best_response":
+        _, y = best_response(game, x, "attacker", eta=1.0)
+        source += ", attacker: exact best response"
+    else:
+        return adaptive_attacker_run(cfg, game, x, source)
+    out = mc_report(game, x, y, cfg.eval, source, nash, device=str(cfg.get("device", "cpu")), attacker=mode)
+    write_outputs(run_dir(), out, "eval.json")
+    print(format_eval(out), flush=True)
+    print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
+    return out
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")
+def _hydra_main(cfg: DictConfig):
+    return evaluate_command(cfg)
+
+
+def main() -> None:
+    _hydra_main()

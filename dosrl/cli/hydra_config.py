@@ -1,0 +1,151 @@
+"""Hydra around the library: composing ``conf/``, the job's run directory, and refusing bad
+input with one message (exit status 2, no traceback, nothing this run made left behind)."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import shutil
+import sys
+import warnings
+from pathlib import Path
+
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import CompactHydraException
+from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf
+
+from ..config import conf_dir, model_from_config
+from ..errors import ConfigError
+from ..game import SchedulingGame
+from ..system import LinearSystem
+
+__all__ = ["CONF_DIR", "compose", "build", "plain", "run_dir", "task_overrides", "resolved_config", "config_hash",
+           "finished", "guarded", "JobFailed"]
+
+CONF_DIR = conf_dir()
+
+
+def plain(node) -> dict:
+    """A config node as plain Python values (``None`` stays ``None``)."""
+    if node is None:
+        return {}
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else dict(node)
+
+
+def build(cfg: DictConfig, warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
+    """The system and the game of a composed config (and the job's torch thread count)."""
+    if cfg.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(cfg.threads))
+    return model_from_config({"system": plain(cfg.system), "game": plain(cfg.game)}, warn=warn)
+
+
+def compose(overrides: list[str] | None = None, config_name: str = "config") -> DictConfig:
+    """The project's config with command-line style overrides, through Hydra's compose API."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        return hydra_compose(config_name=config_name, overrides=list(overrides or []))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return hydra_compose(config_name=config_name, overrides=list(overrides or []))
+
+
+def _hydra():
+    try:
+        return HydraConfig.get()
+    except ValueError:  # not inside a Hydra job
+        return None
+
+
+def run_dir() -> Path:
+    """The Hydra job's output directory (the working directory outside Hydra)."""
+    hc = _hydra()
+    return Path(hc.runtime.output_dir) if hc is not None else Path.cwd()
+
+
+def task_overrides() -> list[str]:
+    """The command line's overrides of the running job (empty outside Hydra)."""
+    hc = _hydra()
+    return list(hc.overrides.task) if hc is not None else []
+
+
+def resolved_config(cfg: DictConfig) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """A short fingerprint of what a run computes (its resolved config, Hydra's own keys aside)."""
+    data = {k: v for k, v in resolved_config(cfg).items() if k not in ("hydra", "skip_existing")}
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def finished(out_dir: Path, fingerprint: str) -> bool:
+    """Whether ``out_dir`` holds a complete run of the config with this fingerprint."""
+    try:
+        data = json.loads((Path(out_dir) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(data.get("complete")) and data.get("config_hash") == fingerprint
+
+
+# --------------------------------------------------------------------------------------------
+# Refusing bad input
+
+
+class JobFailed(ConfigError, CompactHydraException):
+    """A refused input inside a multirun job."""
+
+
+def _remove_refused_run(path: Path) -> None:
+    """Remove what Hydra wrote for a refused run (``.hydra/`` and the job's log) and the run
+    directory if that leaves it empty. Its parent goes too only when it is the dated folder of
+    Hydra's default ``outputs/DATE/TIME`` layout and is left empty: a folder the user named
+    (``hydra.run.dir=results/x``) is never removed, nor is anything Hydra did not write."""
+    hc = _hydra()
+    if not path.is_dir() or hc is None:
+        return
+    if any(not (p.name == ".hydra" or (p.suffix == ".log" and p.is_file())) for p in path.iterdir()):
+        return  # something else is there: not only this run's Hydra files
+    shutil.rmtree(path / ".hydra", ignore_errors=True)
+    for p in path.glob("*.log"):
+        p.unlink(missing_ok=True)
+    try:
+        path.rmdir()
+    except OSError:
+        return
+    user_dir = any(o.split("=", 1)[0].lstrip("+") == "hydra.run.dir" for o in hc.overrides.hydra)
+    if hc.mode == RunMode.RUN and not user_dir:
+        try:  # Hydra's dated folder, if this run was its only content
+            path.parent.rmdir()
+        except OSError:
+            pass
+
+
+def _format_warning(message, category, filename, lineno, line=None):
+    return f"dosrl: warning: {message}\n"
+
+
+def guarded(task):
+    """Run a Hydra task; turn a :class:`ConfigError` into one message and exit status 2."""
+
+    @functools.wraps(task)
+    def wrapper(cfg):
+        warnings.formatwarning = _format_warning
+        try:
+            return task(cfg)
+        except ConfigError as exc:
+            _remove_refused_run(run_dir())
+            hc = _hydra()
+            if hc is not None and hc.mode == RunMode.MULTIRUN:
+                # The launcher records this job as failed, runs the others, and the sweep
+                # exits non-zero; Hydra prints a compact exception as its message alone.
+                raise JobFailed(f"dosrl: error: {exc}") from None
+            print(f"dosrl: error: {exc}", file=sys.stderr, flush=True)
+            sys.exit(2)
+
+    return wrapper

@@ -1,0 +1,158 @@
+"""What a run reports: ``summary.json`` (every key a contract), the console reports of both
+commands, and output files written atomically."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from ..checkpoint import atomic_write_json
+from ..evaluate import policy_summary
+from ..game import SchedulingGame
+from ..system import LinearSystem
+
+__all__ = ["make_summary", "format_report", "format_eval", "format_seconds", "write_outputs"]
+
+
+def format_seconds(s: float) -> str:
+    """``0.84 ms``, ``1.73 s``, ``4 min 12 s``: the unit a reader expects for the size."""
+    if s < 1.0:
+        return f"{s * 1e3:.3g} ms"
+    if s < 120.0:
+        return f"{s:.3g} s"
+    return f"{int(s // 60)} min {s % 60:.0f} s"
+
+
+def make_summary(cfg: DictConfig, system: LinearSystem, game: SchedulingGame, solver: str,
+                 controller: np.ndarray, attacker: np.ndarray, solve_s: float, checkpoint: Path | None,
+                 extra: dict | None = None) -> dict:
+    ps = policy_summary(game, controller, attacker)
+    finite = controller.ndim == 3
+    summary = {
+        "solver": solver,
+        "objective": game.objective,
+        "value": ps["value"],
+        "policy": {
+            "controller": controller[0].tolist() if finite else controller.tolist(),
+            "attacker": attacker[0].tolist() if finite else attacker.tolist(),
+        },
+        "thresholds": ps["thresholds"],
+        "p_transmit": ps["p_transmit"],
+        "p_attack": ps["p_attack"],
+        "nash_conv": ps["nash_conv"],
+        "attacker_best_response": ps["attacker_best_response"],
+        "controller_best_response": ps["controller_best_response"],
+        "feedback_gain": system.feedback_gain.tolist(),
+        "Pbar": system.Pbar.tolist(),
+        "lqg_constant": system.lqg_constant,
+        "closed_loop_cost": system.lqg_constant + ps["value"],
+        "bounded": game.bounded,
+        "condition20": {"threshold": game.condition20, "guaranteed_success": game.guaranteed_success},
+        "N": game.N,
+        "lam": float(game.success[-1, 0]) if game.success.shape == (2, 2) else None,
+        "lam_a": float(game.success[-1, -1]) if game.success.shape == (2, 2) else None,
+        "time_varying": finite,
+        "solve_s": solve_s,
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "seed": int(cfg.seed),
+    }
+    if finite:
+        summary["lqg_constant"] = (extra or {}).get("lqg_constant", summary["lqg_constant"])
+        summary["closed_loop_cost"] = summary["lqg_constant"] + ps["value"]
+    summary.update(extra or {})
+    summary["_stationary"] = ps["stationary"]
+    return summary
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else str(v)
+
+
+def format_report(summary: dict, game: SchedulingGame) -> str:
+    """A readable account of a solved (or learned) game for the console."""
+    L = np.array(summary["feedback_gain"])
+    Pbar = np.array(summary["Pbar"])
+    lines = [
+        f"dosrl — {summary['solver']} solution of G^N (N = {game.N}, objective = {game.objective})",
+        f"  feedback gain L = -F     {np.array2string(L, precision=4)}",
+        f"  Pbar (posterior)         {np.array2string(Pbar, precision=4).replace(chr(10), chr(10) + ' ' * 27)}",
+        f"  condition (20)           {'holds' if game.bounded else 'FAILS: the untruncated game is unbounded'}"
+        f" (guaranteed success {game.guaranteed_success:.4g} vs 1 - 1/rho(A)^2 = {game.condition20:.4g})",
+        f"  value J~                 {summary['value']:.6g}",
+    ]
+    if summary.get("exact_value") is not None:
+        lines.append(f"  exact value (solver)     {summary['exact_value']:.6g}")
+    if summary.get("learned_estimate") is not None:
+        lines.append(f"  learner's own estimate   {summary['learned_estimate']:.6g}")
+    lines += [
+        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  (tr(SQ) = {summary['lqg_constant']:.6g} + J~)",
+        f"  NashConv                 {summary['nash_conv']:.3g}",
+        f"  p_transmit, p_attack     {summary['p_transmit']:.4f}, {summary['p_attack']:.4f}",
+        f"  thresholds (c, a)        {_fmt(summary['thresholds']['controller'])}, {_fmt(summary['thresholds']['attacker'])}",
+        f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
+        + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary else ""),
+    ]
+    ctrl = np.array(summary["policy"]["controller"])
+    att = np.array(summary["policy"]["attacker"])
+    mu = summary.get("_stationary")
+    shown = _states_that_matter(ctrl, att, mu)
+    head = "  state  P(nu!=0)  P(a!=0)" + ("   P(state)" if mu is not None else "")
+    lines += ["", head]
+    for s in shown:
+        row = f"  {s:5d}  {1 - ctrl[s, 0]:8.4f}  {1 - att[s, 0]:7.4f}"
+        if mu is not None:
+            row += f"   {mu[s]:9.3g}"
+        lines.append(row)
+    if shown[-1] < game.N - 1:
+        lines.append(f"  ... states {shown[-1] + 1}..{game.N - 1} play as state {shown[-1]}" + (" (N-1 forced)" if game.force_last else ""))
+    if summary.get("checkpoint"):
+        lines += ["", f"  checkpoint: {summary['checkpoint']}"]
+    return "\n".join(lines)
+
+
+def _states_that_matter(ctrl: np.ndarray, att: np.ndarray, mu) -> list[int]:
+    """States up to where both policies have stopped changing and the chain's mass is spent."""
+    N = ctrl.shape[0]
+    last = 0
+    for p in (ctrl, att):
+        changes = np.flatnonzero(np.any(np.abs(np.diff(p[: N - 1], axis=0)) > 1e-9, axis=1))
+        if changes.size:
+            last = max(last, int(changes[-1]) + 1)
+    if mu is not None:
+        tail = np.cumsum(mu[::-1])[::-1]
+        covered = np.flatnonzero(tail > 1e-4)
+        if covered.size:
+            last = max(last, int(covered[-1]))
+    last = min(max(last + 1, 3), N - 1, 40)
+    return list(range(last + 1))
+
+
+def write_outputs(out_dir: Path, summary: dict, name: str = "summary.json") -> Path:
+    data = {k: v for k, v in summary.items() if not k.startswith("_")}
+    path = Path(out_dir) / name
+    atomic_write_json(path, data)
+    return path
+
+
+def format_eval(r: dict) -> str:
+    """The console report of ``python -m dosrl.evaluate``."""
+    lines = [
+        f"dosrl.evaluate — {r['policy']} on {r['env']} (N = {r['N']})",
+        f"  Monte Carlo cost       {r['avg_cost']:.6g} +- {r['stderr']:.3g}  ({r['steps']} steps, {r['batch']} envs, "
+        f"burn-in {r['burn_in']}, method {r['method']})",
+        f"  predicted (exact)      {r['predicted_cost']:.6g}" + ("   [tr(SQ) + J~]" if r["env"] == "closed_loop" else "   [J~]"),
+    ]
+    if r.get("z_score") is not None:
+        lines.append(f"  (MC - exact) / stderr  {r['z_score']:+.2f}")
+    if r["env"] == "closed_loop" and r["predicted_cost_untruncated"] != r["predicted_cost"]:
+        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  (the closed loop does not cap tau at N-1)")
+    lines += [
+        f"  p_transmit, p_attack   {r['p_transmit']:.4f}, {r['p_attack']:.4f}",
+        f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
+        f"  speed                  {r['steps_per_s']:.3g} env-steps/s ({format_seconds(r['seconds'])})",
+    ]
+    if not r["reliable"]:
+        lines.append(f"  warning: {100 * r['rare_state_share']:.1f}% of the value sits in rarely visited states; raise eval.T")
+    return "\n".join(lines)

@@ -1,0 +1,84 @@
+"""``python -m dosrl`` (and the ``dosrl`` console script): solve or learn the configured game and
+write ``summary.json`` and a policy checkpoint into the run directory.
+
+    python -m dosrl                                   # exact equilibrium of the paper's game
+    python -m dosrl game.lam_a=0.55 system.A='[[1.1,0.4],[0,0.9]]'
+    python -m dosrl solver=nash_q                     # learn it (TensorBoard under the run's tb/)
+    python -m dosrl -m game.lam_a=0.3,0.4,0.5         # a Hydra multirun sweep
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+from .. import checks
+from ..checkpoint import save_checkpoint
+from ..errors import ConfigError
+from ..game import SchedulingGame
+from ..solvers.exact import Solution, solve_finite, solve_stationary
+from .evaluate import mc_report
+from .hydra_config import (CONF_DIR, build, config_hash, finished, guarded, plain, resolved_config, run_dir,
+                           task_overrides)
+from .report import format_report, make_summary, write_outputs
+from .training import LEARNERS, train
+
+__all__ = ["solve_command", "main", "SOLVERS"]
+
+SOLVERS = ("exact", *LEARNERS)
+
+
+def run_exact(cfg: DictConfig, game: SchedulingGame) -> tuple[Solution, dict]:
+    """``solver=exact``: strategy iteration (stationary objectives) or backward DP (finite)."""
+    scfg = plain(cfg.solver)
+    if game.objective == "finite":
+        sol = solve_finite(game)
+        return sol, {"lqg_constant": sol.extra["lqg_constant"], "horizon": game.horizon}
+    sol = solve_stationary(game, tol=checks.number("solver.tol", scfg.get("tol", 1e-11), 0.0, low_open=True),
+                           max_iter=checks.integer("solver.max_iter", scfg.get("max_iter", 500)))
+    return sol, {"iterations": sol.iterations, "residual": sol.residual, "method": sol.extra["method"]}
+
+
+@guarded
+def solve_command(cfg: DictConfig) -> dict:
+    solver = str(cfg.solver.name)
+    checks.choice("solver.name", solver, SOLVERS)
+    system, game = build(cfg)
+    out = run_dir()
+    fingerprint = config_hash(cfg)
+    if cfg.get("skip_existing") and finished(out, fingerprint):
+        print(f"dosrl: {out} already holds this run's results (config {fingerprint}): skipped", flush=True)
+        return {"skipped": True}
+    post_eval = plain(cfg.post_eval) if cfg.get("post_eval") else None
+    ckpt = out / str(cfg.get("checkpoint_name", "policy.pt"))
+    if solver == "exact":
+        sol, extra = run_exact(cfg, game)
+        save_checkpoint(ckpt, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
+                        controller=sol.controller, attacker=sol.attacker, value=sol.value, objective=game.objective,
+                        config=resolved_config(cfg), overrides=task_overrides())
+    else:
+        sol, extra = train(cfg, game, out, solver)  # checkpoints as it goes, with its training state
+    summary = make_summary(cfg, system, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
+    if post_eval:  # score the saved policy by Monte Carlo, as python -m dosrl.evaluate would
+        if sol.controller.ndim == 3:
+            raise ConfigError("post_eval scores stationary policies by Monte Carlo; a finite-horizon solution is "
+                              "evaluated exactly in summary.json")
+        rep = mc_report(game, sol.controller, sol.attacker, post_eval, f"checkpoint {ckpt}", summary["nash_conv"],
+                        str(cfg.get("device", "cpu")))
+        write_outputs(out, rep, "eval.json")
+        summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
+    summary["config_hash"] = fingerprint
+    summary["complete"] = True
+    write_outputs(out, summary)  # written last: its presence marks a finished job
+    print(format_report(summary, game), flush=True)
+    print(f"  summary: {out / 'summary.json'}", flush=True)
+    return {k: v for k, v in summary.items() if not k.startswith("_") and k not in ("policy", "history")}
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+def _hydra_main(cfg: DictConfig):
+    return solve_command(cfg)
+
+
+def main() -> None:
+    _hydra_main()

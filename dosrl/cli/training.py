@@ -1,0 +1,304 @@
+"""The one training loop every learner runs under (``solver=nash_q``, ``solver=minimax_dqn``).
+
+It builds the learner from the environment alone (:class:`~dosrl.solvers.learning.Learner`),
+ties the learner's objective to ``game.objective``, resumes a checkpoint only when nothing that
+changes the result has changed, runs to ``solver.steps`` or ``solver.time_limit`` seconds,
+checkpoints on a schedule, and monitors the exact NashConv of the current pair against the
+exact equilibrium (``solver.monitor_exact``; a failure of that reference is reported and never
+ends a run). The exact analysis lives here, in the command layer, and never in a learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .. import checks, matrix_game
+from ..checkpoint import CheckpointError, check_fingerprint, load_checkpoint, save_checkpoint
+from ..envs import SchedulingGameEnv
+from ..errors import ConfigError
+from ..evaluate import evaluate_pair, nash_conv, thresholds
+from ..game import SchedulingGame
+from ..solvers.exact import Solution, solve
+from ..solvers.learning import Learner, LearnerSettings
+from ..solvers.minimax_dqn import DQNSettings, MinimaxDQN
+from ..solvers.nash_q import NashQ, NashQSettings
+from .hydra_config import plain, resolved_config, task_overrides
+from .monitor import Monitor, policy_figure, stage_value_figure
+
+__all__ = ["LEARNERS", "LoopSettings", "train", "load_resume_state"]
+
+
+# --------------------------------------------------------------------------------------------
+# Which objective a learner learns: the game's own, or a refusal naming game.objective
+
+
+def _nash_q_objective(scfg: dict, game: SchedulingGame) -> dict:
+    if game.objective == "finite":
+        raise ConfigError("game.objective = finite: solver=nash_q learns a stationary objective (average or "
+                          "discounted); finite horizons are solved by solver=exact")
+    obj = scfg.get("objective")
+    if obj is None:
+        obj = game.objective
+    elif (obj == "average") != (game.objective == "average"):
+        raise ConfigError(f"solver.objective = {obj} does not learn game.objective = {game.objective}: use "
+                          f"{'average' if game.objective == 'average' else 'discounted or discounted_plain'}, "
+                          "or leave solver.objective null (it then follows game.objective)")
+    return {"objective": obj, "eta": _same_eta(scfg, game)}
+
+
+def _dqn_objective(scfg: dict, game: SchedulingGame) -> dict:
+    if game.objective == "finite":
+        raise ConfigError("game.objective = finite: solver=minimax_dqn learns a stationary objective (average or "
+                          "discounted); finite horizons are solved by solver=exact")
+    variant = scfg.get("variant")
+    if variant is None:
+        variant = "discounted" if game.objective == "discounted" else "average"
+    elif (variant == "discounted") != (game.objective == "discounted"):
+        raise ConfigError(f"solver.variant = {variant} does not learn game.objective = {game.objective}: use "
+                          f"{'discounted' if game.objective == 'discounted' else 'average or double'}, or leave "
+                          "solver.variant null (it then follows game.objective)")
+    return {"variant": variant, "eta": _same_eta(scfg, game)}
+
+
+def _same_eta(scfg: dict, game: SchedulingGame) -> float:
+    eta = scfg.get("eta")
+    if eta is not None and game.objective == "discounted" and float(eta) != game.eta:
+        raise ConfigError(f"solver.eta = {eta} differs from game.eta = {game.eta}: the learned pair is judged under "
+                          "game.eta; set game.eta, or leave solver.eta null")
+    return game.eta
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerSpec:
+    settings: type[LearnerSettings]
+    build: Callable  # (env, settings, device) -> Learner
+    objective: Callable[[dict, SchedulingGame], dict]  # settings the game decides
+    eval_every: int  # defaults of the loop's intervals (env steps)
+    checkpoint_every: int
+    report: Callable  # (learner, settings, train_s, start) -> summary fields of this learner
+
+
+def _nash_q_report(learner, settings, train_s, start) -> dict:
+    return {"learning_objective": settings.objective}
+
+
+def _dqn_report(learner, settings, train_s, start) -> dict:
+    return {"grad_steps": learner.grad_steps,
+            "grad_steps_per_s": (learner.grad_steps - start["grad_steps"]) / max(train_s, 1e-9),
+            "variant": settings.variant, "target_updates": learner.target_updates}
+
+
+LEARNERS = {
+    "nash_q": LearnerSpec(NashQSettings, lambda env, s, dev: NashQ(env, s, device=dev), _nash_q_objective,
+                          10_000_000, 100_000_000, _nash_q_report),
+    "minimax_dqn": LearnerSpec(DQNSettings, lambda env, s, dev: MinimaxDQN(env, s, device=dev), _dqn_objective,
+                               1_000_000, 10_000_000, _dqn_report),
+}
+
+
+@dataclasses.dataclass
+class LoopSettings:
+    """The loop's own keys of ``conf/solver/<learner>.yaml``: they may change on resume."""
+
+    eval_every: int
+    checkpoint_every: int
+    time_limit: float | None = None  # seconds of training; None: only solver.steps stops the run
+    monitor_exact: bool = True
+    progress: bool = True
+    resume: str | None = None
+    checkpoint_buffer: bool = True
+
+    @classmethod
+    def from_config(cls, scfg: dict, spec: LearnerSpec) -> "LoopSettings":
+        def flag(key, default):
+            v = scfg.get(key, default)
+            if not isinstance(v, bool):
+                raise ConfigError(f"solver.{key} = {v!r} must be true or false")
+            return v
+
+        return cls(
+            eval_every=checks.integer("solver.eval_every", scfg.get("eval_every", spec.eval_every)),
+            checkpoint_every=checks.integer("solver.checkpoint_every", scfg.get("checkpoint_every", spec.checkpoint_every)),
+            time_limit=checks.number("solver.time_limit", scfg.get("time_limit"), 0.0, low_open=True, allow_none=True),
+            monitor_exact=flag("monitor_exact", True),
+            progress=flag("progress", True),
+            resume=scfg.get("resume"),
+            checkpoint_buffer=flag("checkpoint_buffer", True),
+        )
+
+
+def load_resume_state(path, game: SchedulingGame, solver: str, settings: LearnerSettings) -> dict:
+    """The training state of a checkpoint to resume: refused unless it is this solver's, on
+    exactly this game, with the same settings (but for the step budget)."""
+    where = f"checkpoint {path}"
+    data = load_checkpoint(path)
+    if data["solver"] != solver:
+        raise CheckpointError(f"{where} was made by solver={data['solver']}, not solver={solver}: it cannot be resumed here")
+    check_fingerprint(data, game, where)
+    state = data.get("state") or {}
+    saved = (state.get("learner") or {}).get("settings")
+    if not isinstance(saved, dict):
+        raise CheckpointError(f"{where} holds no {solver} training state with its settings to resume")
+    here = settings.as_dict()
+    bad = settings.resume_conflicts(saved)
+    if bad:
+        parts = ", ".join(f"solver.{k} = {here[k]!r} (checkpoint: {saved.get(k)!r})" for k in bad)
+        raise CheckpointError(f"resuming {where} would change {parts}: a resume keeps every setting but "
+                              "solver.steps, the time limit, logging and checkpoint intervals")
+    return state
+
+
+class ExactReference:
+    """The exact equilibrium of the game and exact judgement of learned pairs, for monitoring.
+
+    Any failure (a game too hard for the exact solver, an overflow) is reported once and turns
+    monitoring off; the training run goes on."""
+
+    def __init__(self, game: SchedulingGame):
+        self.game, self.solution, self.failed = game, None, None
+        try:
+            self.solution = solve(game)
+        except Exception as exc:  # noqa: BLE001 - monitoring must never end a training run
+            self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        self.failed = f"{type(exc).__name__}: {exc}"
+        warnings.warn(f"the exact reference failed ({self.failed}); training goes on without exact monitoring",
+                      stacklevel=3)
+
+    @property
+    def active(self) -> bool:
+        return self.failed is None
+
+    @property
+    def value(self) -> float | None:
+        return None if self.solution is None else float(self.solution.value)
+
+    def judge(self, x: np.ndarray, y: np.ndarray) -> dict:
+        if not self.active:
+            return {}
+        try:
+            nc = nash_conv(self.game, x, y)
+            ev = evaluate_pair(self.game, x, y)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(exc)
+            return {}
+        out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, "exact/p_transmit": ev.p_transmit,
+               "exact/p_attack": ev.p_attack}
+        if self.value:
+            out["exact/nash_conv_relative"] = nc["nash_conv"] / abs(self.value)
+        return out
+
+
+def _pair_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> float | None:
+    """The exact value of a pair under the game's objective (None if it cannot be computed)."""
+    try:
+        return float(evaluate_pair(game, x, y).value)
+    except Exception:  # noqa: BLE001 - reported as null rather than ending the run
+        return None
+
+
+def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
+    """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
+    the learned pair with the summary fields every learner reports."""
+    spec = LEARNERS[solver]
+    scfg = plain(cfg.solver)
+    settings = spec.settings.from_config(scfg, **spec.objective(scfg, game))
+    loop = LoopSettings.from_config(scfg, spec)
+    device = str(cfg.get("device", "cpu"))
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
+    state = load_resume_state(loop.resume, game, solver, settings) if loop.resume else None
+
+    learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1), settings, device)
+    if state is not None:
+        learner.load_state_dict(state["learner"])
+    history: list[dict] = list(state.get("history", [])) if state is not None else []
+    reference = ExactReference(game) if loop.monitor_exact else None
+    exact_pair = None
+    if reference is not None and reference.solution is not None and reference.solution.controller.ndim == 2:
+        exact_pair = (reference.solution.controller, reference.solution.attacker)
+    ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
+    config, overrides = resolved_config(cfg), task_overrides()
+    mon = Monitor(out_dir, solver, settings.steps, learner.env_steps, progress=loop.progress)
+
+    start = {"env_steps": learner.env_steps, "grad_steps": getattr(learner, "grad_steps", 0)}
+    every, ckpt_every = loop.eval_every, loop.checkpoint_every
+    fig_every = max(every, settings.steps // 10)
+    next_eval = (learner.env_steps // every + 1) * every
+    next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
+    next_fig = (learner.env_steps // fig_every + 1) * fig_every
+    last_logged = history[-1]["env_steps"] if history else None
+
+    def log_point(final: bool = False) -> None:
+        nonlocal last_logged, next_fig
+        steps = learner.env_steps
+        x, y = learner.policy()
+        point = {"env_steps": steps, **learner.diagnostics(),
+                 "policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)}
+        if reference is not None:
+            point.update(reference.judge(x, y))
+        history.append(point)
+        last_logged = steps
+        rate = mon.advance(steps, value=learner.value_estimate,
+                           **({"nash_conv": point["exact/nash_conv"]} if "exact/nash_conv" in point else {}))
+        mon.scalars(steps, {**{k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"},
+                            "train/env_steps_per_s": rate})
+        if final or steps >= next_fig:
+            next_fig = (steps // fig_every + 1) * fig_every
+            mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
+                                                                 else None, steps), steps)
+            Q = learner.stage_values()
+            V = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)[0].numpy()
+            mon.figure("q/stage_values", stage_value_figure(Q, V, steps), steps)
+
+    def save() -> None:
+        x, y = learner.policy()
+        st = learner.state_dict()
+        if not loop.checkpoint_buffer:
+            st.pop("buffer", None)
+        save_checkpoint(ckpt_path, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
+                        controller=x, attacker=y, value=_pair_value(game, x, y),
+                        learned_estimate=learner.value_estimate, objective=game.objective, config=config,
+                        overrides=overrides, state={"learner": st, "history": history})
+
+    t0 = time.perf_counter()
+    stopped = "steps"
+    while learner.env_steps < settings.steps:
+        if loop.time_limit is not None and time.perf_counter() - t0 >= loop.time_limit:
+            stopped = "time_limit"
+            break
+        learner.update()
+        if learner.env_steps >= next_eval:
+            next_eval = (learner.env_steps // every + 1) * every
+            log_point()
+        if learner.env_steps >= next_ckpt:
+            next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
+            save()
+    train_s = time.perf_counter() - t0
+    if last_logged != learner.env_steps:
+        log_point(final=True)
+    save()
+    mon.close()
+
+    x, y = learner.policy()
+    sol = Solution(objective=game.objective, value=_pair_value(game, x, y), controller=x, attacker=y, solve_s=train_s)
+    extra = {
+        "env_steps": learner.env_steps,
+        "train_s": train_s,
+        "env_steps_per_s": (learner.env_steps - start["env_steps"]) / max(train_s, 1e-9),  # this run's own
+        "stopped": stopped,
+        "exact_value": reference.value if reference is not None else None,
+        "exact_reference": ("off" if reference is None else "ok" if reference.active else reference.failed),
+        "learned_estimate": learner.value_estimate,
+        **spec.report(learner, settings, train_s, start),
+        "history": history,
+    }
+    return sol, extra

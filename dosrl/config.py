@@ -1,0 +1,131 @@
+"""The model from plain Python values or from command-line style overrides, without Hydra.
+
+The command line composes ``conf/`` with Hydra (:mod:`dosrl.cli`); a notebook needs only the
+model, so this module reads the same YAML files with OmegaConf and applies the model's share
+of Hydra's override syntax:
+
+    build_model(["system=scalar", "game.lam_a=0.55", "game.N=80"])
+    build_model(system=dict(A=[[1.1]], B=[[1]], C=[[1]], Q=[[1]], R=[[1]], W=[[1]], U=[[1]]), game=dict(N=40))
+
+Overrides are ``group=option`` for the ``system`` and ``game`` groups, ``key=value``,
+``+key=value``, ``++key=value`` and ``~key`` for keys under ``system.``/``game.`` and ``seed``;
+values are YAML (``[[1.1,0.4],[0,0.9]]``, ``0.55``, ``null``). A test checks the result against
+Hydra's own composition.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+from omegaconf import OmegaConf
+
+from .errors import ConfigError
+from .game import SchedulingGame, game_from_config
+from .system import LinearSystem, system_from_config
+
+__all__ = ["conf_dir", "model_config", "build_model", "model_from_config", "MODEL_GROUPS"]
+
+MODEL_GROUPS = ("system", "game")
+_TOP_KEYS = ("seed", "device")
+
+
+def conf_dir() -> Path:
+    """The config directory: shipped inside the package (``dosrl/conf`` in a wheel), or the
+    repository's top-level ``conf/`` for a checkout or an editable install."""
+    here = Path(__file__).resolve().parent
+    for cand in (here / "conf", here.parent / "conf"):
+        if (cand / "config.yaml").is_file():
+            return cand
+    raise ConfigError(f"the dosrl config directory was not found (looked in {here / 'conf'} and {here.parent / 'conf'})")
+
+
+def _option(group: str, name: str) -> dict:
+    """One option file of a group, with its own ``defaults`` list (``- paper``, ``- _self_``) applied."""
+    path = conf_dir() / group / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
+        raise ConfigError(f"{group}={name}: no such option (allowed: {', '.join(options)})")
+    node = OmegaConf.load(path)
+    defaults = list(node.pop("defaults", []) or [])
+    merged, self_done = OmegaConf.create({}), False
+    for d in defaults or ["_self_"]:
+        if d == "_self_":
+            merged, self_done = OmegaConf.merge(merged, node), True
+        else:
+            merged = OmegaConf.merge(merged, _option(group, str(d)))
+    if not self_done:
+        merged = OmegaConf.merge(merged, node)
+    return merged
+
+
+def _parse_value(text: str):
+    value = yaml.safe_load(text) if text.strip() else ""
+    if isinstance(value, str):  # YAML 1.1 reads 1e-8 as a string; Hydra reads it as a number
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def model_config(overrides: list[str] | None = None) -> dict:
+    """``{"system": ..., "game": ..., "seed": ..., "device": ...}`` as plain values after the overrides."""
+    top = OmegaConf.load(conf_dir() / "config.yaml")
+    choice = {}
+    for d in top.get("defaults", []):
+        if OmegaConf.is_dict(d) or isinstance(d, dict):
+            for k, v in dict(d).items():
+                choice[str(k)] = str(v)
+    keyed = []
+    for raw in overrides or []:
+        text = str(raw)
+        if "=" not in text and not text.startswith("~"):
+            raise ConfigError(f"override {text!r} is not of the form key=value")
+        key = text.split("=", 1)[0]
+        bare = key.lstrip("+~")
+        if bare in MODEL_GROUPS and not key.startswith("~"):
+            choice[bare] = text.split("=", 1)[1]
+        elif bare.split(".", 1)[0] in MODEL_GROUPS + _TOP_KEYS:
+            keyed.append(text)
+        else:
+            raise ConfigError(f"override {text!r}: only system, game (groups or keys), seed and device shape the model")
+    cfg = OmegaConf.create({k: top[k] for k in _TOP_KEYS if k in top})
+    for group in MODEL_GROUPS:
+        cfg[group] = _option(group, choice.get(group, "paper"))
+    for text in keyed:
+        key, _, value = text.partition("=")
+        if key.startswith("~"):
+            path = key[1:]
+            parent, _, leaf = path.rpartition(".")
+            node = OmegaConf.select(cfg, parent) if parent else cfg
+            if node is None or leaf not in node:
+                raise ConfigError(f"override {text!r}: there is no key {path} to delete")
+            node.pop(leaf)
+            continue
+        force, add = key.startswith("++"), key.startswith("+") and not key.startswith("++")
+        path = key.lstrip("+")
+        exists = OmegaConf.select(cfg, path, default="__missing__") != "__missing__"
+        if add and exists:
+            raise ConfigError(f"override {text!r}: {path} exists already (use {path}=... to change it)")
+        if not (add or force) and not exists:
+            raise ConfigError(f"override {text!r}: there is no key {path} (use +{path}=... to add one)")
+        OmegaConf.update(cfg, path, _parse_value(value), merge=False, force_add=True)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def build_model(overrides: list[str] | None = None, *, system: dict | None = None, game: dict | None = None,
+                warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
+    """The validated system and game of the project's config after ``overrides``, with the keys
+    of ``system`` and ``game`` (plain dicts, e.g. ``game=dict(lam_a=0.55)``) set on top."""
+    cfg = model_config(overrides)
+    cfg["system"].update(system or {})
+    cfg["game"].update(game or {})
+    return model_from_config(cfg, warn=warn)
+
+
+def model_from_config(cfg: dict, warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
+    """The system and game of a resolved config's ``system`` and ``game`` sections (plain dicts,
+    as stored in a checkpoint)."""
+    sys_ = system_from_config(dict(cfg["system"]))
+    return sys_, game_from_config(dict(cfg["game"]), sys_, warn=warn)

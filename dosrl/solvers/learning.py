@@ -1,0 +1,141 @@
+"""What the model-free learners share: the :class:`Learner` protocol one training loop drives,
+settings read from a plain mapping and checked at the door, exploration schedules, sampling of
+mixed strategies, exploring restarts and the batch-averaged stochastic-approximation step.
+
+Nothing here knows the game: learners see the environment only through its
+:class:`~dosrl.envs.TransitionSampler` (state and action counts, action masks, sampled steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError
+from ..policies import cdf_table, inverse_cdf
+
+__all__ = [
+    "Learner",
+    "LearnerSettings",
+    "linear_epsilon",
+    "sample_actions",
+    "exploring_restarts",
+    "averaged_update",
+    "forced_from_masks",
+]
+
+
+@runtime_checkable
+class Learner(Protocol):
+    """What the training loop (:mod:`dosrl.cli.training`) needs of a learner."""
+
+    settings: "LearnerSettings"
+    env_steps: int  # environment steps taken so far (all parallel environments together)
+
+    def update(self) -> None:
+        """One batched step of every environment and the learning that follows it."""
+
+    def policy(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pair the learner returns now: ``[N, m]`` and ``[N, n]`` probability tables."""
+
+    @property
+    def value_estimate(self) -> float:
+        """The learner's own estimate of the per-step value of the game."""
+
+    def stage_values(self) -> np.ndarray:
+        """The learned stage matrices ``Q(tau, ., .)`` behind :meth:`policy`, ``[N, m, n]``."""
+
+    def diagnostics(self) -> dict:
+        """Scalars worth logging (``name -> float``)."""
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly (tensors and plain Python values only)."""
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+@dataclasses.dataclass
+class LearnerSettings:
+    """Base of the learners' settings: a dataclass of plain values, one field per config key."""
+
+    # Keys that may differ on resume: they change how long a run goes, not what it computes.
+    RESUMABLE = ("steps",)
+
+    def validate(self):  # pragma: no cover - every learner overrides it
+        return self
+
+    @classmethod
+    def from_config(cls, cfg, **fallback):
+        """Settings from a mapping (``conf/solver/<name>.yaml``); keys that are not settings of
+        this learner (the training loop's own) are ignored, and a ``None`` value takes
+        ``fallback[key]`` or the default."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: cfg[k] for k in cfg if k in names and cfg[k] is not None}
+        for k, v in fallback.items():
+            if kw.get(k) is None and v is not None:
+                kw[k] = v
+        return cls(**kw).validate()
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def resume_conflicts(self, saved: dict) -> list[str]:
+        """Settings that differ from ``saved`` (a checkpoint's) and would change the result."""
+        here = self.as_dict()
+        return [k for k in sorted(here) if k not in self.RESUMABLE and k in saved and saved[k] != here[k]] + [
+            k for k in sorted(here) if k not in saved and k not in self.RESUMABLE]
+
+
+def linear_epsilon(start: float, end: float, decay_steps: int, steps: int) -> float:
+    """Exploration rate decaying linearly from ``start`` to ``end`` over ``decay_steps`` (GLIE)."""
+    return start + min(1.0, steps / decay_steps) * (end - start)
+
+
+def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps, gen: torch.Generator) -> torch.Tensor:
+    """Sample from the per-state strategy ``probs[tau]``; with probability ``eps`` (a number, or
+    one per environment) a uniform action instead."""
+    k = probs.shape[1]
+    u = torch.rand(2, tau.shape[0], generator=gen, device=tau.device, dtype=torch.float64)
+    greedy = inverse_cdf(cdf_table(probs), tau, u[0])
+    if not torch.is_tensor(eps) and eps <= 0:
+        return greedy
+    # given u < eps, u / eps is again uniform: one draw gives the coin and the action
+    uniform = (u[1] / eps * k).long().clamp_(max=k - 1)
+    return torch.where(u[1] < eps, uniform, greedy)
+
+
+def exploring_restarts(tau_next: torch.Tensor, prob: float, n_states: int,
+                       gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Restart each environment with probability ``prob`` at a uniformly drawn state (so that the
+    rarely visited deep holding times are learned too). Returns ``(next states, restarted)``."""
+    if prob <= 0:
+        return tau_next, torch.zeros_like(tau_next, dtype=torch.bool)
+    u = torch.rand(tau_next.shape, generator=gen, device=tau_next.device, dtype=torch.float64)
+    fresh = torch.randint(0, n_states, tau_next.shape, generator=gen, device=tau_next.device)
+    restart = u < prob
+    return torch.where(restart, fresh, tau_next), restart
+
+
+def averaged_update(values: torch.Tensor, counts: torch.Tensor, idx: torch.Tensor, target: torch.Tensor,
+                    omega: float) -> torch.Tensor:
+    """Apply a batch of targets to a table: per entry, the batch mean with one step that compounds
+    the ``k`` sample steps ``1/(n+1)^omega .. 1/(n+k)^omega``; ``counts`` is advanced in place."""
+    k = torch.bincount(idx, minlength=values.numel()).to(torch.float64)
+    total = torch.zeros_like(values).index_add_(0, idx, target)
+    beta = 1.0 - torch.exp(-k * (counts + 0.5 * (k + 1.0)).pow(-omega))
+    counts += k
+    return torch.where(k > 0, values + beta * (total / k.clamp(min=1.0) - values), values)
+
+
+def forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | None:
+    """The forced pair at the last state read off the action masks the players observe, or None."""
+    full_c, full_a = mc.all(-1), ma.all(-1)
+    if bool(full_c.all() and full_a.all()):
+        return None
+    restricted = torch.nonzero(~(full_c & full_a)).flatten().tolist()
+    if restricted != [mc.shape[0] - 1] or int(mc[-1].sum()) != 1 or int(ma[-1].sum()) != 1:
+        raise ConfigError("the learners support action masks that force one action per player in the last state only")
+    return int(mc[-1].nonzero()), int(ma[-1].nonzero())
