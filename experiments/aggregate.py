@@ -57,16 +57,20 @@ def collect(root: Path, allow_incomplete: bool = False) -> tuple[list[dict], lis
 
 
 def sweep_table(jobs: list[dict], learned: str = "nash_q") -> list[dict]:
-    """One row per ``lam_a``: the exact solution beside the learned one."""
+    """One row per ``lam_a``: the exact solution beside the learned one.
+
+    Every ``lam_a`` needs both jobs: a missing one makes the sweep incomplete (never filled in
+    from the other solver's results)."""
     by = {}
     for s in jobs:
         by.setdefault(round(float(s["lam_a"]), 6), {})[s["solver"]] = s
+    missing = {name: [lam for lam in sorted(by) if name not in by[lam]] for name in ("exact", learned)}
+    if any(missing.values()):
+        parts = [f"no {name} job for lam_a = {', '.join(f'{v:g}' for v in lams)}" for name, lams in missing.items() if lams]
+        raise IncompleteSweep("incomplete sweep: " + "; ".join(parts) + " (rerun the sweep: finished jobs are skipped)")
     rows = []
     for lam in sorted(by):
-        ex, le = by[lam].get("exact"), by[lam].get(learned)
-        if ex is None:
-            continue
-        src = le if le is not None else ex
+        ex, src = by[lam]["exact"], by[lam][learned]
         rows.append({
             "lam_a": lam,
             "exact_value": ex["value"],
@@ -132,7 +136,11 @@ def main(argv=None) -> int:
         return 2
     for m in missing:
         print(f"aggregate: warning: skipped incomplete job {m}", file=sys.stderr)
-    rows = sweep_table(jobs, args.learned)
+    try:
+        rows = sweep_table(jobs, args.learned)
+    except IncompleteSweep as exc:
+        print(f"aggregate: error: {exc}", file=sys.stderr)
+        return 2
     write_csv(args.out / "sweep.csv", rows, SWEEP_COLUMNS)
     write_hparams(args.out / "tb_hparams", rows)
     print(f"aggregate: {len(rows)} points -> {args.out / 'sweep.csv'}")

@@ -57,13 +57,15 @@ def main(argv=None) -> int:
     print("reproduce: " + " ".join(cmd), flush=True)
     proc = subprocess.run(cmd, stdout=subprocess.DEVNULL)
     if proc.returncode != 0:
-        print("reproduce: some sweep jobs failed; aggregating the finished ones is refused", file=sys.stderr)
+        print(f"reproduce: error: some sweep jobs failed (exit status {proc.returncode}; their messages are above): "
+              "nothing is aggregated. Rerun to retry them: finished jobs are skipped", file=sys.stderr)
+        return 2
     try:
         jobs, _ = aggregate.collect(out / "multirun")
+        rows = aggregate.sweep_table(jobs)
     except aggregate.IncompleteSweep as exc:
         print(f"reproduce: error: {exc}", file=sys.stderr)
         return 2
-    rows = aggregate.sweep_table(jobs)
     aggregate.write_csv(out / "sweep.csv", rows, aggregate.SWEEP_COLUMNS)
     aggregate.write_hparams(out / "tb_hparams", rows)
     print(f"reproduce: sweep of {len(rows)} points done at {time.perf_counter() - t0:.0f} s", flush=True)
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
     print(table_md(rows))
     print(f"reproduce: wrote {out}/sweep.csv, comparison.csv, case1.png, comparison.png, table.md "
           f"in {time.perf_counter() - t0:.0f} s")
-    return 0 if proc.returncode == 0 else 1
+    return 0
 
 
 if __name__ == "__main__":

@@ -86,3 +86,18 @@ def test_multirun_keeps_good_points_when_one_fails(tmp_path):
     assert (tmp_path / "multi" / "0" / "summary.json").exists()
     assert (tmp_path / "multi" / "2" / "summary.json").exists()
     assert not (tmp_path / "multi" / "1").exists()
+
+
+def test_a_refused_run_removes_only_what_it_made(tmp_path):
+    # the user's own (empty) folder above hydra.run.dir stays
+    (tmp_path / "results").mkdir()
+    proc = subprocess.run([sys.executable, "-m", "dosrl", "game.N=1", f"hydra.run.dir={tmp_path}/results/run"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 2 and "game.N" in proc.stderr
+    assert (tmp_path / "results").is_dir() and not (tmp_path / "results" / "run").exists()
+    # Hydra's default outputs/DATE/TIME: the run's folders go, nothing else
+    (tmp_path / "outputs" / "mine").mkdir(parents=True)
+    proc = subprocess.run([sys.executable, "-m", "dosrl", "game.N=1"], capture_output=True, text=True, cwd=tmp_path,
+                          timeout=300)
+    assert proc.returncode == 2
+    assert sorted(p.name for p in (tmp_path / "outputs").iterdir()) == ["mine"]

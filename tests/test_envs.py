@@ -138,3 +138,11 @@ def test_heavy_tails_are_flagged(paper_system):
     with pytest.warns(UserWarning, match="rarely|fewer than 30"):
         r = monte_carlo(g, sol.controller, sol.attacker, T=10**5, batch=1000)
     assert not r.reliable and r.rare_state_share > 0.01
+
+
+def test_time_varying_policies_are_refused_by_the_modules():
+    from dosrl.errors import ConfigError
+    from dosrl.policies import tabular_module
+
+    with pytest.raises(ConfigError, match="time-varying"):
+        tabular_module(np.full((3, 5, 2), 0.5), "controller")

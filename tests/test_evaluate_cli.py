@@ -55,22 +55,90 @@ def test_threshold_pair_and_best_response(tmp_path):
     proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "game.lam_a=0.6", "eval.attacker=best_response", "eval.T=200000")
     assert proc.returncode == 0, proc.stderr
     br = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert pair["method"] == br["method"] == "fused"
     assert br["predicted_cost"] >= pair["predicted_cost"]
     assert br["nash_conv"] is None
 
 
-@pytest.mark.parametrize("case", ["missing", "corrupt", "other_N", "other_actions", "nothing", "bad_env"])
-def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case):
+class Foreign:
+    """Unpickling this needs code: a data-only loader must refuse it."""
+
+
+def _bad_files(tmp_path, checkpoint):
+    import torch
+
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    raw = open(checkpoint, "rb").read()
+    (tmp_path / "truncated.pt").write_bytes(raw[: len(raw) // 2])
+    torch.save({"format": "dosrl-policy", "version": 2, "payload": Foreign()}, tmp_path / "foreign.pt")
+    data = torch.load(checkpoint, weights_only=True)
+    torch.save({**data, "version": 1}, tmp_path / "old.pt")
+    tampered = {**data, "config": {**data["config"], "game": {**data["config"]["game"], "c_s": 1000.0}}}
+    torch.save(tampered, tmp_path / "tampered.pt")
+
+
+@pytest.mark.parametrize("case, words", [
+    ("missing", "does not exist"), ("foreign", "corrupt or not a dosrl checkpoint"),
+    ("tampered", "another game (it differs in cost_controller)"), ("other_N", "N = 50 (this game: 40)"),
+    ("nothing", "nothing to evaluate"), ("bad_env", "eval.env"),
+])
+def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
+    _bad_files(tmp_path, checkpoint)
     args = {
         "missing": [f"checkpoint={tmp_path}/nope.pt"],
-        "corrupt": [f"checkpoint={tmp_path}/bad.pt"],
+        "foreign": [f"checkpoint={tmp_path}/foreign.pt"],
+        "tampered": [f"checkpoint={tmp_path}/tampered.pt"],
         "other_N": [f"checkpoint={checkpoint}", "game.N=40"],
-        "other_actions": [f"checkpoint={checkpoint}", "game=multilevel"],
         "nothing": [],
         "bad_env": [f"checkpoint={checkpoint}", "eval.env=cartpole"],
     }[case]
-    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     proc = run_eval(tmp_path, *args)
     assert proc.returncode == 2
-    assert "dosrl: error:" in proc.stderr and "Traceback" not in proc.stderr
+    assert "dosrl: error:" in proc.stderr and words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "eval").exists()
+
+
+@pytest.mark.parametrize("case, words", [
+    ("bad", "corrupt or not a dosrl checkpoint"), ("truncated", "corrupt or not a dosrl checkpoint"),
+    ("foreign", "corrupt or not a dosrl checkpoint"), ("old", "format version 1"),
+    ("tampered", "another game (it differs in cost_controller)"), ("multilevel", "n_controller"),
+])
+def test_checkpoints_are_data_of_one_game(tmp_path, checkpoint, case, words):
+    from dosrl.checkpoint import CheckpointError, load_checkpoint
+    from dosrl.cli.evaluate import model_of_checkpoint
+    from dosrl.cli.hydra_config import compose
+
+    _bad_files(tmp_path, checkpoint)
+    path = checkpoint if case == "multilevel" else tmp_path / f"{case}.pt"
+    with pytest.raises(CheckpointError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        data = load_checkpoint(path)
+        if case == "multilevel":  # the game a command line moves it to must fit its policies
+            from dosrl.checkpoint import check_signature
+            from dosrl.cli.hydra_config import build
+
+            check_signature(data, build(compose(["game=multilevel"]))[1], f"checkpoint {path}")
+        model_of_checkpoint(data, compose([], config_name="evaluate"), str(path))
+    # the untouched checkpoint rebuilds its own game, fingerprint and all
+    _, game = model_of_checkpoint(load_checkpoint(checkpoint), compose([], config_name="evaluate"), checkpoint)
+    assert game.success[-1, -1] == 0.6
+
+
+def test_the_method_that_ran_is_recorded(paper_system):
+    import warnings
+
+    from dosrl.game import make_game
+    from dosrl.montecarlo import monte_carlo
+    from dosrl.policies import threshold_policy
+    from dosrl.system import make_system
+
+    x, y = threshold_policy(50, 2, 3), threshold_policy(50, 2, 5)
+    game = make_game(paper_system, N=50, lam_a=0.6)
+    assert monte_carlo(game, x, y, T=20_000, batch=1000).method == "fused"
+    # the fused closed loop has steady gains: a transient filter (system.P0) runs the kernels, and says so
+    s = paper_system
+    transient = make_game(make_system(s.A, s.B, s.C, s.Q, s.R, s.W, s.U, P0=[[10, 0], [0, 10]]), N=50, lam_a=0.6)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = monte_carlo(transient, x, y, env="closed_loop", T=20_000, batch=1000)
+    assert res.method == "kernel" and any("eval.method=kernel" in str(w.message) for w in caught)

@@ -117,6 +117,40 @@ def test_sweep_through_submitit_local_aggregates_and_skips(tmp_path):
     figures.case1(figures.read_csv(out / "sweep.csv"), out / "case1.png")
     figures.comparison(figures.read_csv(out / "comparison.csv"), out / "comparison.png")
     assert (out / "case1.png").stat().st_size > 10_000 and (out / "comparison.png").stat().st_size > 10_000
+    # a learned job that is missing altogether (failed, or never run) makes the sweep incomplete
+    import shutil
+
+    shutil.rmtree(tmp_path / "multirun" / "nash_q" / "lam_a=0.6")
+    jobs, missing = aggregate.collect(tmp_path / "multirun")
+    assert not missing
+    with pytest.raises(aggregate.IncompleteSweep, match="no nash_q job for lam_a = 0.6"):
+        aggregate.sweep_table(jobs)
+    assert aggregate.main([str(tmp_path / "multirun"), "--out", str(tmp_path / "res2")]) == 2
+    assert not (tmp_path / "res2" / "sweep.csv").exists()
+
+
+def _job(solver, lam_a, value):
+    return {"solver": solver, "lam_a": lam_a, "value": value, "nash_conv": 0.0, "p_transmit": 0.2, "p_attack": 0.1,
+            "thresholds": {"controller": 3, "attacker": 4}, "bounded": True, "checkpoint": f"{solver}-{lam_a}.pt"}
+
+
+def test_sweep_table_never_fills_a_learned_row_from_the_exact_job():
+    jobs = [_job("exact", 0.4, 550.0), _job("nash_q", 0.4, 551.0), _job("exact", 0.5, 487.0)]
+    with pytest.raises(aggregate.IncompleteSweep, match="no nash_q job for lam_a = 0.5"):
+        aggregate.sweep_table(jobs)
+    rows = aggregate.sweep_table(jobs[:2])
+    assert rows[0]["learned_value"] == 551.0 and rows[0]["_checkpoint"] == "nash_q-0.4.pt"
+    with pytest.raises(aggregate.IncompleteSweep, match="no exact job for lam_a = 0.4"):
+        aggregate.sweep_table(jobs[1:2])
+
+
+def test_reproduce_refuses_to_aggregate_after_a_failed_job(tmp_path):
+    import reproduce_paper
+
+    code = reproduce_paper.main(["--out", str(tmp_path / "r"), "--launcher", "basic", "game.lam_a=0.5,1.5",
+                                 "solver=exact", "post_eval.T=10000"])
+    assert code == 2
+    assert not (tmp_path / "r" / "sweep.csv").exists() and not (tmp_path / "r" / "table.md").exists()
 
 
 def test_failing_point_keeps_the_others(tmp_path):

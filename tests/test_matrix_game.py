@@ -58,7 +58,7 @@ def test_2x2_known_games():
 @settings(max_examples=40, deadline=None)
 @given(st.integers(2, 4), st.integers(2, 4), st.integers(0, 10_000))
 def test_general_games_against_nashpy(m, n, seed):
-    nashpy = pytest.importorskip("nashpy")
+    import nashpy  # in the test extra: a missing install must fail here, not skip
     rng = np.random.default_rng(seed)
     A = rng.integers(-5, 6, size=(m, n)).astype(float) if seed % 3 == 0 else rng.normal(size=(m, n))
     Q = torch.tensor(A)[None]

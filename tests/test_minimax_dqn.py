@@ -168,6 +168,10 @@ def test_checkpoint_round_trip_and_resume(easy_game):
         c.update()
     for (k, va), vc in zip(a.loss.state_dict().items(), c.loss.state_dict().values()):
         torch.testing.assert_close(va, vc, msg=k)
+    # the returned policy (stage equilibria of the averaged Q) and its value estimate too
+    (xa, ya), (xc, yc) = a.policy(), c.policy()
+    assert abs(xa - xc).max() <= 1e-9 and abs(ya - yc).max() <= 1e-9
+    assert a.value_estimate == pytest.approx(c.value_estimate, rel=1e-9)
     # saved without its replay buffer (solver.checkpoint_buffer=false): it refills and trains on
     light = b.state_dict()
     light.pop("buffer")
@@ -208,3 +212,12 @@ def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
 
     proc = run_eval(tmp_path, f"checkpoint={summary['checkpoint']}", "eval.T=100000")
     assert proc.returncode == 0, proc.stderr[-2000:]
+    # the estimate in the summary is the returned (averaged) network's; a resume with another
+    # architecture or another number of environments is refused with one line
+    assert summary["stopped"] == "steps" and summary["learned_estimate"] is not None
+    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.steps=400000",
+                     "solver.buffer_size=100000", "solver.hidden=32", "solver.n_envs=512",
+                     f"solver.resume={summary['checkpoint']}", run="refused")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "solver.hidden = 32 (checkpoint: 64)" in proc.stderr and "solver.n_envs = 512" in proc.stderr
+    assert not (tmp_path / "refused").exists()

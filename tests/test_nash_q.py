@@ -15,6 +15,11 @@ from dosrl.solvers.nash_q import NashQ, NashQSettings, QLearningAttacker
 
 from .test_cli import run_dosrl
 
+TINY = ["solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.batch=20000", "solver.eps_decay_steps=1500000",
+        "solver.eval_every=500000", "solver.progress=false"]
+# what may differ between a resumed and an uninterrupted run: timings, paths and the command line
+RUN_SPECIFIC = {"train_s", "solve_s", "env_steps_per_s", "checkpoint", "config_hash"}
+
 SMALL = NashQSettings(steps=4_000_000, batch=20_000, eps_decay_steps=3_000_000, reset_prob=0.1, seed=3)
 
 
@@ -112,9 +117,11 @@ def test_q_learning_attacker_reaches_best_response(small_game):
 
 def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     proc = run_dosrl(tmp_path, "solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.steps=2000000",
-                     "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.eval_every=500000",
-                     "solver.progress=false")
+                     "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.eval_every=500000")
     assert proc.returncode == 0, proc.stderr
+    # without a terminal the bar is printed once per update (4 evaluations, the start and the close)
+    bars = [line for line in proc.stderr.replace("\r", "\n").splitlines() if line.startswith("nash_q:")]
+    assert 4 <= len(bars) <= 7, bars
     run = tmp_path / "run"
     summary = json.loads((run / "summary.json").read_text())
     for key in ("env_steps", "train_s", "exact_value", "value", "nash_conv", "checkpoint"):
@@ -122,6 +129,8 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     assert summary["solver"] == "nash_q" and summary["env_steps"] >= 2_000_000
     assert summary["nash_conv"] <= 0.01 * summary["exact_value"]
     assert list((run / "tb" / "nash_q").glob("events.out.tfevents.*"))
+    assert " ms" not in proc.stdout.split("train time")[1].splitlines()[0]  # seconds, not 30868.51 ms
+    assert len(summary["history"]) == 4 and summary["history"][0]["env_steps"] == 500_000
     # resume from the checkpoint with a larger budget; a checkpoint of another game is refused
     proc = run_dosrl(tmp_path, "solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.steps=2500000",
                      "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.progress=false",
@@ -131,3 +140,143 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     proc = run_dosrl(tmp_path, "solver=nash_q", "game.N=12", "game.lam_a=0.6", "solver.progress=false",
                      f"solver.resume={summary['checkpoint']}", run="run3")
     assert proc.returncode == 2 and "another game" in proc.stderr
+
+
+def _summary(tmp_path, run):
+    return json.loads((tmp_path / run / "summary.json").read_text())
+
+
+def test_cli_resume_equals_the_uninterrupted_run(tmp_path):
+    assert run_dosrl(tmp_path, *TINY, "solver.steps=2000000", run="full").returncode == 0
+    assert run_dosrl(tmp_path, *TINY, "solver.steps=1000000", run="half").returncode == 0
+    half = _summary(tmp_path, "half")
+    proc = run_dosrl(tmp_path, *TINY, "solver.steps=2000000", f"solver.resume={half['checkpoint']}", run="resumed")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    full, resumed = _summary(tmp_path, "full"), _summary(tmp_path, "resumed")
+    assert set(full) == set(resumed)
+    for key in sorted(set(full) - RUN_SPECIFIC):
+        assert resumed[key] == full[key], key
+    assert len(full["history"]) == 4 and full["history"][0]["env_steps"] == 500_000  # every point, the first too
+
+
+def test_cli_resume_refusals(tmp_path):
+    from dosrl.checkpoint import CheckpointError
+    from dosrl.cli.training import load_resume_state
+    from dosrl.config import build_model
+
+    assert run_dosrl(tmp_path, *TINY, "solver.steps=500000", run="base").returncode == 0
+    ckpt = _summary(tmp_path, "base")["checkpoint"]
+    # on the command line: one line, exit status 2, nothing left behind
+    proc = run_dosrl(tmp_path, *TINY, "solver.batch=10000", f"solver.resume={ckpt}", run="refused")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-1500:]
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()] and "solver.batch = 10000" in proc.stderr
+    assert not (tmp_path / "refused").exists()
+    # every refusal, in process
+    data = torch.load(ckpt, weights_only=True)
+    torch.save({k: v for k, v in data.items() if k != "fingerprint"}, tmp_path / "no_fingerprint.pt")
+    torch.save({**data, "solver": "exact", "state": None}, tmp_path / "exact.pt")
+    _, game = build_model(["game.N=12", "game.lam_a=0.5"])
+    _, other = build_model(["game.N=12", "game.lam_a=0.5", "system.W=[[2,0],[0,1]]"])
+    same = NashQSettings(batch=20000, eps_decay_steps=1500000)
+    cases = [
+        (NashQSettings(batch=10000, eps_decay_steps=1500000), game, ckpt, "solver.batch = 10000 (checkpoint: 20000)"),
+        (NashQSettings(batch=20000, eps_decay_steps=1500000, omega=0.8), game, ckpt, "solver.omega = 0.8"),
+        (same, other, ckpt, "another game (it differs in state_cost)"),
+        (same, game, tmp_path / "exact.pt", "made by solver=exact"),
+        (same, game, tmp_path / "no_fingerprint.pt", "it has no 'fingerprint'"),
+        (same, game, tmp_path / "nope.pt", "does not exist"),
+    ]
+    for settings, g, path, message in cases:
+        with pytest.raises(CheckpointError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            load_resume_state(path, g, "nash_q", settings)
+    # a longer budget, other intervals and a time limit may change
+    assert load_resume_state(ckpt, game, "nash_q", NashQSettings(batch=20000, eps_decay_steps=1500000, steps=10**9))
+    proc = run_dosrl(tmp_path, *TINY, "solver.steps=700000", "solver.eval_every=100000", "solver.time_limit=600",
+                     f"solver.resume={ckpt}", run="longer")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_cli_time_limit_monitor_figures_and_checkpoint_value(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from dosrl.checkpoint import load_checkpoint
+    from dosrl.config import build_model
+
+    proc = run_dosrl(tmp_path, *TINY, "solver.steps=1000000000000", "solver.time_limit=3", run="limited")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = _summary(tmp_path, "limited")
+    assert s["stopped"] == "time_limit" and 3.0 <= s["train_s"] < 30.0 and s["complete"]
+    assert s["exact_reference"] == "ok" and s["exact_value"] is not None
+    data = load_checkpoint(s["checkpoint"])
+    _, game = build_model(["game.N=12", "game.lam_a=0.5"])
+    pair = evaluate_pair(game, data["controller"].numpy(), data["attacker"].numpy()).value
+    assert data["value"] == pytest.approx(pair, rel=1e-12) == s["value"]  # the exact value of the pair
+    assert data["learned_estimate"] == pytest.approx(s["learned_estimate"])
+    acc = EventAccumulator(str(next((tmp_path / "limited" / "tb").rglob("events.out.tfevents.*")).parent)).Reload()
+    assert {"policy/acting_probability", "q/stage_values"} <= set(acc.Tags()["images"])
+    assert "exact/nash_conv" in acc.Tags()["scalars"]
+    # without the exact reference: no exact monitoring, the run is the same otherwise
+    proc = run_dosrl(tmp_path, *TINY, "solver.steps=500000", "solver.monitor_exact=false", run="unmonitored")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = _summary(tmp_path, "unmonitored")
+    assert s["exact_value"] is None and s["exact_reference"] == "off" and "nash_conv" in s
+    assert all("exact/nash_conv" not in h for h in s["history"])
+
+
+def test_a_failing_exact_reference_does_not_end_training(tmp_path, monkeypatch, recwarn):
+    from dosrl.cli import training
+    from dosrl.cli.hydra_config import build, compose
+
+    def broken(game):
+        raise RuntimeError("the exact solver broke")
+
+    monkeypatch.setattr(training, "solve", broken)
+    cfg = compose(["solver=nash_q", "game.N=12", "solver.steps=300000", "solver.batch=20000", "solver.progress=false",
+                   "solver.eval_every=100000"])
+    _, game = build(cfg)
+    sol, extra = training.train(cfg, game, tmp_path, "nash_q")
+    assert extra["env_steps"] >= 300_000 and "the exact solver broke" in extra["exact_reference"]
+    assert extra["exact_value"] is None and (tmp_path / "policy.pt").is_file()
+    assert any("training goes on without exact monitoring" in str(w.message) for w in recwarn)
+
+
+@pytest.mark.parametrize("args, field", [
+    (["game.objective=finite"], "game.objective"),
+    (["game.objective=discounted", "solver.objective=average"], "game.objective"),
+    (["solver.objective=discounted"], "game.objective"),
+    (["game.objective=discounted", "solver.eta=0.9"], "game.eta"),
+    (["solver=minimax_dqn", "solver.variant=discounted"], "game.objective"),
+    (["solver=minimax_dqn", "game.objective=finite"], "game.objective"),
+    (["solver.time_limit=-1"], "solver.time_limit"),
+    (["solver.monitor_exact=maybe"], "solver.monitor_exact"),
+])
+def test_learner_objective_is_the_game_s(tmp_path, args, field):
+    from dosrl.cli import training
+    from dosrl.cli.hydra_config import build, compose
+    from dosrl.errors import ConfigError
+
+    cfg = compose(["solver=nash_q", "game.N=12", *args])
+    _, game = build(cfg, warn=False)
+    with pytest.raises(ConfigError, match=field):
+        training.train(cfg, game, tmp_path, str(cfg.solver.name))
+    assert not any(tmp_path.iterdir())  # refused before anything is written
+
+
+def test_learner_objective_refusal_on_the_command_line(tmp_path):
+    proc = run_dosrl(tmp_path, "solver=nash_q", "game.objective=finite")
+    assert proc.returncode == 2 and "game.objective" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_discounted_game_learns_its_own_objective(tmp_path):
+    from dosrl.cli import training
+    from dosrl.cli.hydra_config import build, compose
+
+    cfg = compose(["solver=nash_q", "game.N=12", "game.lam_a=0.5", "game.objective=discounted", "game.eta=0.99",
+                   "solver.steps=3000000", "solver.batch=20000", "solver.eps_decay_steps=2000000",
+                   "solver.progress=false"])
+    _, game = build(cfg)
+    sol, extra = training.train(cfg, game, tmp_path, "nash_q")
+    assert extra["learning_objective"] == "discounted" and sol.objective == "discounted"
+    assert extra["learned_estimate"] == pytest.approx(extra["exact_value"], rel=0.05)
+    assert nash_conv(game, sol.controller, sol.attacker)["nash_conv"] <= 0.02 * extra["exact_value"]

@@ -3,7 +3,7 @@
 name: minimax_dqn
 variant: null           # null: game.objective | average (RVI) | discounted (relative form, eta) | double (online picks, target scores)
 eta: null               # must be null or game.eta: the learned pair is judged under game.eta
-steps: 10000000         # env steps (all parallel environments); about 2.5 minutes on the paper game, 2 cores
+steps: 8000000          # env steps (all parallel environments); about 2.3 minutes on the paper game, 2 cores
 n_envs: 1024
 buffer_size: 4194304    # transitions, stored time-major as [buffer_size // n_envs, n_envs]
 regression: cells       # cells: exact least squares on every stored target | minibatch: sampled transitions
@@ -17,7 +17,7 @@ depth: 3
 fourier: 12             # Fourier features of log(1 + tau)
 eps_start: 0.3          # exploration of the most exploring environment ...
 eps_end: 0.02           # ... decaying linearly to this ...
-eps_decay_steps: 5000000   # ... over this many env steps
+eps_decay_steps: 20000000  # ... over this many env steps
 eps_alpha: 1.0          # environment i of E explores with eps^(1 + eps_alpha i / (E - 1)) (Ape-X)
 reset_prob: 0.01        # exploring restarts (they also cut the traces)
 buckets: 48             # log-spaced holding-time buckets of the target normalisation
@@ -28,7 +28,7 @@ seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000
 checkpoint_buffer: true # include the replay buffer in checkpoints: exact resume, ~256 MB at the default buffer_size
-time_limit: 170         # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
+time_limit: 160         # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
 monitor_exact: true     # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)
 resume: null            # path of a minimax_dqn checkpoint to continue (same game and settings; steps may grow)
 progress: true

@@ -80,7 +80,7 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
         f"  Pbar (posterior)         {np.array2string(Pbar, precision=4).replace(chr(10), chr(10) + ' ' * 27)}",
         f"  condition (20)           {'holds' if game.bounded else 'FAILS: the untruncated game is unbounded'}"
         f" (guaranteed success {game.guaranteed_success:.4g} vs 1 - 1/rho(A)^2 = {game.condition20:.4g})",
-        f"  value J~                 {summary['value']:.6g}",
+        f"  value J~ (this pair)     {summary['value']:.6g}",
     ]
     if summary.get("exact_value") is not None:
         lines.append(f"  exact value (solver)     {summary['exact_value']:.6g}")

@@ -39,32 +39,29 @@ __all__ = ["LEARNERS", "LoopSettings", "train", "load_resume_state"]
 # Which objective a learner learns: the game's own, or a refusal naming game.objective
 
 
+def _follow_game(scfg: dict, game: SchedulingGame, solver: str, key: str, allowed: dict) -> dict:
+    """The learner's ``solver.<key>`` for ``game.objective``: ``allowed`` maps each objective the
+    learner can learn to its values of ``key`` (the first is the default when ``key`` is null)."""
+    if game.objective not in allowed:
+        raise ConfigError(f"game.objective = {game.objective}: solver={solver} learns a stationary objective "
+                          f"({' or '.join(allowed)}); finite horizons are solved by solver=exact")
+    value, options = scfg.get(key), allowed[game.objective]
+    if value is None:
+        value = options[0]
+    elif value not in options and any(value in v for v in allowed.values()):
+        raise ConfigError(f"solver.{key} = {value} does not learn game.objective = {game.objective}: use "
+                          f"{' or '.join(options)}, or leave solver.{key} null (it then follows game.objective)")
+    return {key: value, "eta": _same_eta(scfg, game)}
+
+
 def _nash_q_objective(scfg: dict, game: SchedulingGame) -> dict:
-    if game.objective == "finite":
-        raise ConfigError("game.objective = finite: solver=nash_q learns a stationary objective (average or "
-                          "discounted); finite horizons are solved by solver=exact")
-    obj = scfg.get("objective")
-    if obj is None:
-        obj = game.objective
-    elif (obj == "average") != (game.objective == "average"):
-        raise ConfigError(f"solver.objective = {obj} does not learn game.objective = {game.objective}: use "
-                          f"{'average' if game.objective == 'average' else 'discounted or discounted_plain'}, "
-                          "or leave solver.objective null (it then follows game.objective)")
-    return {"objective": obj, "eta": _same_eta(scfg, game)}
+    return _follow_game(scfg, game, "nash_q", "objective",
+                        {"average": ("average",), "discounted": ("discounted", "discounted_plain")})
 
 
 def _dqn_objective(scfg: dict, game: SchedulingGame) -> dict:
-    if game.objective == "finite":
-        raise ConfigError("game.objective = finite: solver=minimax_dqn learns a stationary objective (average or "
-                          "discounted); finite horizons are solved by solver=exact")
-    variant = scfg.get("variant")
-    if variant is None:
-        variant = "discounted" if game.objective == "discounted" else "average"
-    elif (variant == "discounted") != (game.objective == "discounted"):
-        raise ConfigError(f"solver.variant = {variant} does not learn game.objective = {game.objective}: use "
-                          f"{'discounted' if game.objective == 'discounted' else 'average or double'}, or leave "
-                          "solver.variant null (it then follows game.objective)")
-    return {"variant": variant, "eta": _same_eta(scfg, game)}
+    return _follow_game(scfg, game, "minimax_dqn", "variant",
+                        {"average": ("average", "double"), "discounted": ("discounted",)})
 
 
 def _same_eta(scfg: dict, game: SchedulingGame) -> float:

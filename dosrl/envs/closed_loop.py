@@ -12,7 +12,7 @@ Per step ``k`` (state: plant ``x_k``, sensor estimate ``xs_k``, the controller's
 5. the plant moves, ``x_{k+1} = A x_k + B u_k + w_k``, is measured, ``y = C x + v``, and the
    sensor's Kalman filter (steady, or transient from ``P0``) updates ``xs``.
 
-The average cost per step is ``tr(S Q) + J~`` (NOTES; eq. long): the separation theorem is
+The average cost per step is ``tr(S Q) + J~`` (docs/model.md; eq. long): the separation theorem is
 checked by simulating this environment. Groups, actions and observations are those of
 :class:`~dosrl.envs.SchedulingGameEnv` (so any policy runs in both unchanged); the controller
 also observes its prediction ``("controller", "estimate")``.

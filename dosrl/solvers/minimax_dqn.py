@@ -92,7 +92,7 @@ class DQNSettings(LearnerSettings):
 
     variant: str = "average"
     eta: float = 1.0 - 1e-8
-    steps: int = 10_000_000  # env steps (all parallel environments)
+    steps: int = 8_000_000  # env steps (all parallel environments)
     n_envs: int = 1024
     buffer_size: int = 4_194_304  # transitions; the storage is [buffer_size // n_envs, n_envs]
     regression: str = "cells"  # cells: exact least squares on every stored target | minibatch: sampled transitions
@@ -106,7 +106,7 @@ class DQNSettings(LearnerSettings):
     fourier: int = 12  # Fourier features of log(1 + tau)
     eps_start: float = 0.3  # exploration of the most exploring environment ...
     eps_end: float = 0.02  # ... decaying linearly to this ...
-    eps_decay_steps: int = 5_000_000  # ... over this many env steps
+    eps_decay_steps: int = 20_000_000  # ... over this many env steps
     eps_alpha: float = 1.0  # environment i of E explores with eps^(1 + eps_alpha i / (E - 1)) (Ape-X)
     reset_prob: float = 0.01  # exploring restarts (they also cut the traces)
     buckets: int = 48

@@ -18,7 +18,7 @@ Objectives (``solver.objective``):
   ``eta = 1 - 1e-8`` is usable; the normalised value is ``(1 - eta) V_eta(0) = (2 - eta) V(0)``.
 * ``discounted_plain`` — the textbook normalised form ``(1 - eta) c + eta V(s')``. Its level
   moves by ``alpha (1 - eta)`` per update, so at ``eta = 1 - 1e-8`` it needs ~``1 / (1 - eta)``
-  updates per entry (NOTES, trap 5): kept to show why the relative forms are used.
+  updates per entry (docs/model.md, trap 5): kept to show why the relative forms are used.
 
 At ``N - 1`` both players are forced (eq. prob_Q): the learner sees it as a state whose action
 masks allow one action each, and ``V(N-1) = Q(N-1, forced)``.
