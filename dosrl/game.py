@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from . import checks
 from .errors import ConfigError
 from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
 
-__all__ = ["SchedulingGame", "make_game", "game_from_config", "fingerprint_diff", "OBJECTIVES"]
+__all__ = ["SchedulingGame", "make_game", "sinr_success", "game_from_config", "fingerprint_diff", "OBJECTIVES"]
 
 OBJECTIVES = ("average", "discounted", "finite")
 
@@ -49,6 +50,9 @@ class SchedulingGame:
     condition20: float = float("nan")  # 1 - 1/rho(A)^2
     guaranteed_success: float = float("nan")  # max_x min_j sum_i x_i success[i, j]
     system: LinearSystem | None = field(default=None, repr=False, compare=False)
+    # the physical level of each action, where the game has them (an SINR power game): what a
+    # figure of the equilibrium plots; None: the action index is the level
+    powers: tuple[tuple[float, ...], tuple[float, ...]] | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_controller(self) -> int:
@@ -244,6 +248,32 @@ def guaranteed_success(success: np.ndarray) -> float:
     return float(-value[0])
 
 
+def _powers(name: str, value) -> np.ndarray:
+    """A power list of an SINR game: >= 2 entries, the first 0 (idle), strictly increasing."""
+    arr = _vector(name, value)
+    if arr.size < 2 or arr[0] != 0.0 or np.any(np.diff(arr) <= 0):
+        raise ConfigError(f"{name} must list at least 2 powers, the first 0 (idle) and strictly increasing "
+                          f"(allowed: 0 = p_0 < p_1 < ...), got {arr.tolist()}")
+    return arr
+
+
+def sinr_success(tx_power, jam_power, noise: float, bits: int) -> np.ndarray:
+    """Packet success of a power game (BPSK, independent bit errors):
+
+        success[i, j] = (1 - Qf(sqrt(2 tx_power[i] / (jam_power[j] + noise))))^bits,
+
+    ``Qf(x) = erfc(x / sqrt(2)) / 2``, and 0 for ``tx_power[i] = 0`` (no transmission).
+    """
+    from scipy.special import erfc
+
+    tx, jam = np.asarray(tx_power, dtype=np.float64), np.asarray(jam_power, dtype=np.float64)
+    snr = 2.0 * tx[:, None] / (jam[None, :] + noise)
+    bit_error = 0.5 * erfc(np.sqrt(snr) / np.sqrt(2.0))
+    success = np.exp(bits * np.log1p(-bit_error))  # (1 - ber)^bits without underflow trouble
+    success[tx == 0.0] = 0.0
+    return success
+
+
 def make_game(
     system: LinearSystem,
     *,
@@ -260,8 +290,17 @@ def make_game(
     eta: float = 1.0 - 1e-8,
     horizon: int | None = None,
     warn: bool = True,
+    tx_power=None,
+    jam_power=None,
+    noise: float | None = None,
+    bits: int | None = None,
+    tx_price: float = 0.0,
+    jam_price: float = 0.0,
 ) -> SchedulingGame:
     """Validate the game's parameters and build G^N for ``system``.
+
+    With ``tx_power`` and ``jam_power`` given it is an SINR power game (:func:`sinr_success`):
+    ``cost_controller = tx_price * tx_power``, ``cost_attacker = jam_price * jam_power``.
 
     ``success`` (an ``m x n`` matrix), ``cost_controller`` (``m``) and ``cost_attacker`` (``n``)
     give the general form; left ``None`` they are the paper's 2x2 game from ``lam, lam_a, c_s,
@@ -283,6 +322,25 @@ def make_game(
             raise ConfigError(f"game.horizon must be an integer >= 1 for objective=finite, got {horizon!r}")
         horizon = int(horizon)
 
+    powers = None
+    if tx_power is not None or jam_power is not None:
+        if success is not None or cost_controller is not None or cost_attacker is not None:
+            raise ConfigError("an SINR game (game.tx_power, game.jam_power) derives game.success and the costs: "
+                              "leave game.success, game.cost_controller and game.cost_attacker null")
+        tx, jam = _powers("game.tx_power", tx_power), _powers("game.jam_power", jam_power)
+        try:
+            noise = float(noise)
+        except (TypeError, ValueError):
+            raise ConfigError(f"game.noise must be a number > 0, got {noise!r}") from None
+        if not (np.isfinite(noise) and noise > 0):
+            raise ConfigError(f"game.noise = {noise} is outside the allowed range (0, inf)")
+        if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) or bits < 1:
+            raise ConfigError(f"game.bits must be a positive integer (the packet length), got {bits!r}")
+        tx_price = checks.number("game.tx_price", tx_price, 0.0)
+        jam_price = checks.number("game.jam_price", jam_price, 0.0)
+        success = sinr_success(tx, jam, noise, int(bits))
+        cost_controller, cost_attacker = tx_price * tx, jam_price * jam
+        powers = (tuple(tx.tolist()), tuple(jam.tolist()))
     if success is None:
         lam = _check_prob("game.lam", lam)
         lam_a = _check_prob("game.lam_a", lam_a)
@@ -344,6 +402,7 @@ def make_game(
         condition20=float(threshold),
         guaranteed_success=guaranteed,
         system=system,
+        powers=powers,
     )
 
 
@@ -365,4 +424,10 @@ def game_from_config(game_cfg, system: LinearSystem, warn: bool = True) -> Sched
         eta=g.get("eta", 1.0 - 1e-8),
         horizon=g.get("horizon"),
         warn=warn,
+        tx_power=g.get("tx_power"),
+        jam_power=g.get("jam_power"),
+        noise=g.get("noise"),
+        bits=g.get("bits"),
+        tx_price=g.get("tx_price", 0.0),
+        jam_price=g.get("jam_price", 0.0),
     )

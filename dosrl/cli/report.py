@@ -41,6 +41,8 @@ def make_summary(cfg: DictConfig, system: LinearSystem, game: SchedulingGame, so
         "thresholds": ps["thresholds"],
         "p_transmit": ps["p_transmit"],
         "p_attack": ps["p_attack"],
+        "mean_level_controller": ps["mean_level_controller"],
+        "mean_level_attacker": ps["mean_level_attacker"],
         "nash_conv": ps["nash_conv"],
         "attacker_best_response": ps["attacker_best_response"],
         "controller_best_response": ps["controller_best_response"],
@@ -53,6 +55,10 @@ def make_summary(cfg: DictConfig, system: LinearSystem, game: SchedulingGame, so
         "N": game.N,
         "lam": float(game.success[-1, 0]) if game.success.shape == (2, 2) else None,
         "lam_a": float(game.success[-1, -1]) if game.success.shape == (2, 2) else None,
+        "success": game.success.tolist(),
+        "cost_controller": game.cost_controller.tolist(),
+        "cost_attacker": game.cost_attacker.tolist(),
+        "powers": None if game.powers is None else {"tx_power": list(game.powers[0]), "jam_power": list(game.powers[1])},
         "time_varying": finite,
         "solve_s": solve_s,
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
@@ -90,18 +96,29 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
         f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  (tr(SQ) = {summary['lqg_constant']:.6g} + J~)",
         f"  NashConv                 {summary['nash_conv']:.3g}",
         f"  p_transmit, p_attack     {summary['p_transmit']:.4f}, {summary['p_attack']:.4f}",
+        *([f"  mean level (c, a)        {summary['mean_level_controller']:.4f}, {summary['mean_level_attacker']:.4f}"]
+          if summary.get("mean_level_controller") is not None and game.success.shape != (2, 2) else []),
         f"  thresholds (c, a)        {_fmt(summary['thresholds']['controller'])}, {_fmt(summary['thresholds']['attacker'])}",
         f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
         + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary else ""),
     ]
+    if game.success.shape != (2, 2):
+        rows = np.array2string(game.success, precision=4, suppress_small=True).splitlines()
+        lines.append("  success[i, j]            " + rows[0])
+        lines += ["                           " + r for r in rows[1:]]
+        if game.powers is not None:
+            lines.append(f"  powers (tx; jam)         {list(game.powers[0])}; {list(game.powers[1])}")
     ctrl = np.array(summary["policy"]["controller"])
     att = np.array(summary["policy"]["attacker"])
     mu = summary.get("_stationary")
     shown = _states_that_matter(ctrl, att, mu)
-    head = "  state  P(nu!=0)  P(a!=0)" + ("   P(state)" if mu is not None else "")
+    multi = game.success.shape != (2, 2)
+    head = "  state  P(nu!=0)  P(a!=0)" + ("  level c  level a" if multi else "") + ("   P(state)" if mu is not None else "")
     lines += ["", head]
     for s in shown:
         row = f"  {s:5d}  {1 - ctrl[s, 0]:8.4f}  {1 - att[s, 0]:7.4f}"
+        if multi:
+            row += f"  {ctrl[s] @ np.arange(ctrl.shape[1]):7.3f}  {att[s] @ np.arange(att.shape[1]):7.3f}"
         if mu is not None:
             row += f"   {mu[s]:9.3g}"
         lines.append(row)

@@ -18,6 +18,7 @@ from ..errors import ConfigError
 from ..game import SchedulingGame
 from ..solvers.exact import Solution, solve_finite, solve_stationary
 from .evaluate import mc_report
+from .figures import levels_figure, save_figure
 from .hydra_config import (CONF_DIR, build, config_hash, finished, guarded, plain, resolved_config, run_dir,
                            task_overrides)
 from .report import format_report, make_summary, write_outputs
@@ -67,6 +68,11 @@ def solve_command(cfg: DictConfig) -> dict:
                         str(cfg.get("device", "cpu")))
         write_outputs(out, rep, "eval.json")
         summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
+    if max(game.n_controller, game.n_attacker) > 2:  # a figure of the levels the equilibrium plays
+        x, y = (sol.controller[0], sol.attacker[0]) if sol.controller.ndim == 3 else (sol.controller, sol.attacker)
+        summary["levels_figure"] = str(save_figure(
+            levels_figure(x, y, game.powers, summary.get("_stationary"), f"{solver}: levels played, N = {game.N}"),
+            out / "levels.png"))
     summary["config_hash"] = fingerprint
     summary["complete"] = True
     write_outputs(out, summary)  # written last: its presence marks a finished job

@@ -13,7 +13,7 @@ __all__ = ["policy_summary"]
 
 
 def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray) -> dict:
-    """Value, NashConv, both best responses, rates, thresholds and stationary law of a pair.
+    """Value, NashConv, both best responses, rates, mean levels, thresholds and stationary law of a pair.
 
     Stationary pairs (``[N, k]``) are judged under ``game.objective`` (average cost, or the
     ``(1 - eta)``-normalised discounted value); time-varying pairs (``[K, N, k]``) over the
@@ -28,12 +28,14 @@ def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.nd
         p_t, p_a = finite_rates(game, controller, attacker)
         first_c, first_a = controller[0], attacker[0]
         stationary = None
+        levels = (None, None)
     else:
         pe = evaluate_pair(game, controller, attacker)
         nc = nash_conv(game, controller, attacker)
         value, br_a, br_c = pe.value, nc["attacker_best_response"], nc["controller_best_response"]
         p_t, p_a, stationary = pe.p_transmit, pe.p_attack, pe.stationary
         first_c, first_a = controller, attacker
+        levels = tuple(float(stationary @ (p @ np.arange(p.shape[1]))) for p in (controller, attacker))
     return {
         "value": value,
         "nash_conv": br_a - br_c,
@@ -41,6 +43,9 @@ def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.nd
         "controller_best_response": br_c,
         "p_transmit": p_t,
         "p_attack": p_a,
+        # the stationary mean of the action index (0 = idle): the level played, multi-level games
+        "mean_level_controller": levels[0],
+        "mean_level_attacker": levels[1],
         "thresholds": {"controller": thresholds(first_c), "attacker": thresholds(first_a)},
         "stationary": stationary,
     }

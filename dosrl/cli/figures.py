@@ -1,0 +1,106 @@
+"""Figures a person reads (matplotlib, Agg): the training monitor's, and the equilibrium's levels.
+
+* :func:`policy_figure` — ``P(transmit | tau)`` and ``P(attack | tau)`` of a pair against the
+  holding time, the exact equilibrium's beside a learned one (TensorBoard
+  ``policy/acting_probability``);
+* :func:`stage_value_figure` — the learned ``Q(tau, i, j)`` as a heatmap with a colour bar, and
+  ``val Q(tau)`` (TensorBoard ``q/stage_values``);
+* :func:`levels_figure` — for games of more than two levels: the mean transmission and jamming
+  level (the power, in an SINR game) the pair plays at each holding time (``levels.png``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["policy_figure", "stage_value_figure", "levels_figure", "save_figure"]
+
+
+def policy_figure(x: np.ndarray, y: np.ndarray, exact: tuple[np.ndarray, np.ndarray] | None = None, step: int = 0):
+    """``P(action != 0 | tau)`` of both players against the holding time (learned, and exact)."""
+    tau = np.arange(x.shape[0])
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=80)
+    ax.step(tau, 1.0 - x[:, 0], where="mid", color="C0", lw=2, label="controller, learned")
+    ax.step(tau, 1.0 - y[:, 0], where="mid", color="C3", lw=2, label="attacker, learned")
+    if exact is not None:
+        ax.step(tau, 1.0 - exact[0][:, 0], where="mid", color="C0", ls="--", lw=1, label="controller, exact")
+        ax.step(tau, 1.0 - exact[1][:, 0], where="mid", color="C3", ls="--", lw=1, label="attacker, exact")
+    ax.set(xlabel="holding time tau", ylabel="P(transmit | tau), P(attack | tau)", ylim=(-0.03, 1.03),
+           title=f"policies at {step:.3g} env steps")
+    if x.shape[0] > 200:
+        ax.set_xscale("symlog", linthresh=10)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def stage_value_figure(Q: np.ndarray, V: np.ndarray | None = None, step: int = 0):
+    """The learned stage matrices ``Q(tau, i, j)``: a heatmap over holding times and joint actions
+    (colour: ``sign(Q) log10(1 + |Q|)``, since costs span orders of magnitude) and ``val Q(tau)``."""
+    N, m, n = Q.shape
+    flat = Q.reshape(N, m * n)
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(9.6, 3.6), dpi=80, gridspec_kw={"width_ratios": [1.4, 1]})
+    shown = np.sign(flat) * np.log10(1.0 + np.abs(flat))
+    im = a0.imshow(shown.T, aspect="auto", origin="lower", interpolation="nearest", cmap="viridis",
+                   extent=(-0.5, N - 0.5, -0.5, m * n - 0.5))
+    a0.set_yticks(range(m * n), [f"({i},{j})" for i in range(m) for j in range(n)], fontsize=7)
+    a0.set(xlabel="holding time tau", ylabel="joint action (controller, attacker)", title="Q(tau, i, j)")
+    cb = fig.colorbar(im, ax=a0)
+    cb.set_label("sign(Q) log10(1 + |Q|)")
+    if V is not None:
+        a1.plot(np.arange(N), V, color="k")
+        a1.set(xlabel="holding time tau", ylabel="val Q(tau)", title=f"stage values at {step:.3g} steps")
+        if np.all(V > 0) and V.max() > 100 * V.min():
+            a1.set_yscale("log")
+    fig.tight_layout()
+    return fig
+
+
+def levels_figure(x: np.ndarray, y: np.ndarray, powers=None, stationary: np.ndarray | None = None, title: str = ""):
+    """Mean level of each player against the holding time: ``sum_i level_i x[tau, i]`` where
+    ``level`` is the action's power (``powers = (tx_power, jam_power)``) or its index."""
+    N = x.shape[0]
+    lc = np.asarray(powers[0]) if powers is not None else np.arange(x.shape[1])
+    la = np.asarray(powers[1]) if powers is not None else np.arange(y.shape[1])
+    tau = np.arange(N)
+    fig, ax = plt.subplots(figsize=(7.0, 4.0), dpi=100)
+    ax.step(tau, x @ lc, where="mid", color="C0", lw=2, label="sensor: mean transmission " +
+            ("power" if powers is not None else "level"))
+    ax.step(tau, y @ la, where="mid", color="C3", lw=2, label="jammer: mean jamming " +
+            ("power" if powers is not None else "level"))
+    ax.set(xlabel="holding time tau (steps since the last packet)",
+           ylabel="power" if powers is not None else "level (action index)", title=title)
+    if stationary is not None:
+        deep = np.flatnonzero(np.cumsum(stationary) > 1.0 - 1e-4)
+        ax.set_xlim(-0.5, min(N - 0.5, (deep[0] if deep.size else N) + 5.5))
+        ax2 = ax.twinx()
+        ax2.bar(tau, stationary, color="grey", alpha=0.25, width=0.8, label="P(tau), stationary")
+        ax2.set_ylabel("stationary probability of tau", color="grey")
+        ax2.set_ylim(0, max(float(stationary.max()) * 3.0, 1e-12))
+    ax.legend(fontsize=8, loc="center right")
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` as a PNG atomically (a temporary name, then renamed) and close it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
