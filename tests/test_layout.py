@@ -157,3 +157,10 @@ def test_model_config_refuses_what_does_not_shape_the_model():
     for bad in (["solver=nash_q"], ["game.nope=1"], ["game=cartpole"], ["+game.lam=0.3"]):
         with pytest.raises(ConfigError):
             model_config(bad)
+
+
+def test_the_command_line_knows_every_learner():
+    from dosrl.cli.solve import SOLVERS
+    from dosrl.cli.training import LEARNERS
+
+    assert SOLVERS == ("exact", *LEARNERS)

@@ -17,16 +17,15 @@ from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game import SchedulingGame
 from ..solvers.exact import Solution, solve_finite, solve_stationary
-from .evaluate import mc_report
-from .figures import levels_figure, save_figure
 from .hydra_config import (CONF_DIR, build, config_hash, finished, guarded, plain, resolved_config, run_dir,
                            task_overrides)
 from .report import format_report, make_summary, write_outputs
-from .training import LEARNERS, train
 
 __all__ = ["solve_command", "main", "SOLVERS"]
 
-SOLVERS = ("exact", *LEARNERS)
+# the learners (TorchRL, TensorBoard) and Monte Carlo are imported only by the runs that use
+# them: an exact solve starts seconds sooner (tests/test_layout.py keeps this list true)
+SOLVERS = ("exact", "nash_q", "minimax_dqn")
 
 
 def run_exact(cfg: DictConfig, game: SchedulingGame) -> tuple[Solution, dict]:
@@ -58,17 +57,23 @@ def solve_command(cfg: DictConfig) -> dict:
                         controller=sol.controller, attacker=sol.attacker, value=sol.value, objective=game.objective,
                         config=resolved_config(cfg), overrides=task_overrides())
     else:
+        from .training import train
+
         sol, extra = train(cfg, game, out, solver)  # checkpoints as it goes, with its training state
     summary = make_summary(cfg, system, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
     if post_eval:  # score the saved policy by Monte Carlo, as python -m dosrl.evaluate would
         if sol.controller.ndim == 3:
             raise ConfigError("post_eval scores stationary policies by Monte Carlo; a finite-horizon solution is "
                               "evaluated exactly in summary.json")
+        from .evaluate import mc_report
+
         rep = mc_report(game, sol.controller, sol.attacker, post_eval, f"checkpoint {ckpt}", summary["nash_conv"],
                         str(cfg.get("device", "cpu")))
         write_outputs(out, rep, "eval.json")
         summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
     if max(game.n_controller, game.n_attacker) > 2:  # a figure of the levels the equilibrium plays
+        from .figures import levels_figure, save_figure
+
         x, y = (sol.controller[0], sol.attacker[0]) if sol.controller.ndim == 3 else (sol.controller, sol.attacker)
         summary["levels_figure"] = str(save_figure(
             levels_figure(x, y, game.powers, summary.get("_stationary"), f"{solver}: levels played, N = {game.N}"),
