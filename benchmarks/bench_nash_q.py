@@ -18,7 +18,6 @@ import warnings
 
 import numpy as np
 import torch
-
 from omegaconf import OmegaConf
 
 from dosrl.config import build_model, conf_dir

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import warnings
 
-from dosrl.config import build_model
 from dosrl.checkpoint import load_checkpoint
+from dosrl.config import build_model
 from dosrl.envs import SchedulingGameEnv
 from dosrl.evaluate import best_response, evaluate_pair
 from dosrl.policies import threshold_policy

@@ -6,11 +6,11 @@ import importlib
 import pkgutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import grimp
 import pytest
+import tomllib
 from omegaconf import OmegaConf
 
 import dosrl

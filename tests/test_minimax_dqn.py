@@ -12,8 +12,8 @@ from dosrl.envs import SchedulingGameEnv
 from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
 from dosrl.game import make_game
-from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN
 from dosrl.solvers.exact import solve_stationary
+from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN
 
 from .test_cli import run_dosrl
 

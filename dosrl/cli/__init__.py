@@ -6,6 +6,7 @@
 * :mod:`.training` — the one training loop every learner runs under (time and step budgets,
   resuming, checkpoints, the optional exact reference);
 * :mod:`.monitor` — TensorBoard (scalars and labelled figures) and the progress bar;
+* :mod:`.figures` — the figures: policies and stage values for TensorBoard, ``levels.png``;
 * :mod:`.report` — summaries, the console reports and atomic output files;
 * :mod:`.hydra_config` — composing ``conf/``, run directories, refusing bad input cleanly.
 

@@ -17,8 +17,17 @@ from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game import SchedulingGame
 from ..solvers.exact import Solution, solve_finite, solve_stationary
-from .hydra_config import (CONF_DIR, build, config_hash, finished, guarded, plain, resolved_config, run_dir,
-                           task_overrides)
+from .hydra_config import (
+    CONF_DIR,
+    build,
+    config_hash,
+    finished,
+    guarded,
+    plain,
+    resolved_config,
+    run_dir,
+    task_overrides,
+)
 from .report import format_report, make_summary, write_outputs
 
 __all__ = ["solve_command", "main", "SOLVERS"]

@@ -29,8 +29,8 @@ from ..solvers.exact import Solution, solve
 from ..solvers.learning import Learner, LearnerSettings
 from ..solvers.minimax_dqn import DQNSettings, MinimaxDQN
 from ..solvers.nash_q import NashQ, NashQSettings
-from .hydra_config import plain, resolved_config, task_overrides
 from .figures import policy_figure, stage_value_figure
+from .hydra_config import plain, resolved_config, task_overrides
 from .monitor import Monitor
 
 __all__ = ["LEARNERS", "LoopSettings", "train", "load_resume_state"]

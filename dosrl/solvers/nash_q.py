@@ -32,8 +32,14 @@ import numpy as np
 import torch
 
 from .. import checks, matrix_game
-from .learning import (LearnerSettings, averaged_update, exploring_restarts, forced_from_masks, linear_epsilon,
-                       sample_actions)
+from .learning import (
+    LearnerSettings,
+    averaged_update,
+    exploring_restarts,
+    forced_from_masks,
+    linear_epsilon,
+    sample_actions,
+)
 
 __all__ = ["NashQSettings", "NashQ", "QLearningAttacker", "OBJECTIVES"]
 
