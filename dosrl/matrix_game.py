@@ -208,42 +208,47 @@ def solve_simplex(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     """Exact solution of a batch of ``m x n`` zero-sum games (rows minimise) by a vectorised simplex.
 
     Games with a pure saddle point are answered directly; each other game is shifted and scaled
-    to entries in ``[1, 2]`` (the value moves with it), so the
-    pivots see well-scaled data whatever the costs' magnitude; the arithmetic is float64 for any
-    input dtype. Every returned pair is verified: its exploitability must be within ``1e-10`` of
+    to entries in ``[1, 2]`` (the value moves with it), so that the pivots see well-scaled data
+    whatever the costs' magnitude; the arithmetic is float64 for any input dtype. Every returned pair is verified: its exploitability must be within ``1e-10`` of
     the game's spread of entries. A game that fails the check (none has in the tests) is solved
     again by HiGHS, with a warning, rather than returned unverified.
     """
     shape = Q.shape
     m, n = shape[-2], shape[-1]
     flat = Q.detach().reshape(-1, m, n).to(torch.float64)
-    lo = flat.amin((1, 2), keepdim=True)
-    spread = flat.amax((1, 2), keepdim=True) - lo
-    spread = torch.where(spread > 0, spread, torch.ones_like(spread))
-    P = (flat - lo) / spread + 1.0
     # Pure saddle points first: exact min/max of entries, no tolerance (ties to the lower index).
     row_max, col_min = flat.amax(2), flat.amin(1)
     minimax, i_best = row_max.min(1)
     maximin, j_best = col_min.max(1)
-    pure = maximin >= minimax
     v = minimax.clone()
     x = torch.nn.functional.one_hot(i_best, m).to(torch.float64)
     y = torch.nn.functional.one_hot(j_best, n).to(torch.float64)
-    done = torch.ones(flat.shape[0], dtype=torch.bool, device=Q.device)
-    mixed = torch.nonzero(~pure).squeeze(1)
+    mixed = torch.nonzero(maximin < minimax).squeeze(1)
+    if mixed.numel() == 0:
+        to = dict(dtype=Q.dtype, device=Q.device)
+        return v.to(**to).reshape(shape[:-2]), x.to(**to).reshape(*shape[:-2], m), y.to(**to).reshape(*shape[:-2], n)
+    G = flat[mixed]
+    lo = G.amin((1, 2), keepdim=True)
+    spread = G.amax((1, 2), keepdim=True) - lo  # > 0: a game without a saddle is not constant
+    P = (G - lo) / spread + 1.0
+    vm = torch.empty(G.shape[0], dtype=torch.float64, device=Q.device)
+    xm = torch.empty(G.shape[0], m, dtype=torch.float64, device=Q.device)
+    ym = torch.empty(G.shape[0], n, dtype=torch.float64, device=Q.device)
+    done = torch.empty(G.shape[0], dtype=torch.bool, device=Q.device)
     chunk = max(4096, _SIMPLEX_ELEMENTS // ((n + 1) * (m + n + 1)))
-    for a in range(0, mixed.numel(), chunk):
-        sel = mixed[a:a + chunk]
-        vs, x[sel], y[sel], done[sel] = _simplex_chunk(P[sel])
-        v[sel] = (vs - 1.0) * spread.view(-1)[sel] + lo.view(-1)[sel]
-    bad = ~done | ~(exploitability(flat, x, y) <= _VERIFY_TOL * spread.view(-1))
+    for a in range(0, G.shape[0], chunk):
+        sl = slice(a, a + chunk)
+        vm[sl], xm[sl], ym[sl], done[sl] = _simplex_chunk(P[sl])
+    vm = (vm - 1.0) * spread.view(-1) + lo.view(-1)
+    bad = ~done | ~(exploitability(G, xm, ym) <= _VERIFY_TOL * spread.view(-1))
     if bad.any():
         import warnings
 
         idx = torch.nonzero(bad).squeeze(1)
         warnings.warn(f"the batched simplex left {idx.numel()} of {flat.shape[0]} games unverified; "
                       "they were solved by HiGHS instead", RuntimeWarning, stacklevel=2)
-        v[idx], x[idx], y[idx] = solve_lp(flat[idx])
+        vm[idx], xm[idx], ym[idx] = solve_lp(G[idx])
+    v[mixed], x[mixed], y[mixed] = vm, xm, ym
     to = dict(dtype=Q.dtype, device=Q.device)
     return v.to(**to).reshape(shape[:-2]), x.to(**to).reshape(*shape[:-2], m), y.to(**to).reshape(*shape[:-2], n)
 
@@ -293,6 +298,6 @@ def solve_stage(Q: torch.Tensor, forced: tuple[int, int] | None) -> tuple[torch.
 
 def exploitability(Q: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``max_j (x'Q)_j - min_i (Qy)_i`` per game: zero exactly at an equilibrium."""
-    best_col = (x.unsqueeze(-1) * Q).sum(-2).amax(-1)
-    best_row = (Q * y.unsqueeze(-2)).sum(-1).amin(-1)
+    best_col = (x.unsqueeze(-2) @ Q).squeeze(-2).amax(-1)
+    best_row = (Q @ y.unsqueeze(-1)).squeeze(-1).amin(-1)
     return best_col - best_row
