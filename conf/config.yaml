@@ -55,7 +55,7 @@ hydra:
         solver.resume                    learners: continue a checkpoint (same game and settings)
         solver.monitor_exact             learners: judge the pair by the exact solver while training
         seed, device, threads            random seed, cpu | cuda, torch CPU threads (null: default)
-        post_eval                        score the result by Monte Carlo into eval.json, e.g. post_eval.T=1000000
+        post_eval                        score the result by Monte Carlo into eval.json, e.g. 'post_eval={T: 1000000}'
         skip_existing                    skip a job whose run directory already holds this config's results
 
       == Current config (override any key: key=value) ==
