@@ -328,12 +328,7 @@ def make_game(
             raise ConfigError("an SINR game (game.tx_power, game.jam_power) derives game.success and the costs: "
                               "leave game.success, game.cost_controller and game.cost_attacker null")
         tx, jam = _powers("game.tx_power", tx_power), _powers("game.jam_power", jam_power)
-        try:
-            noise = float(noise)
-        except (TypeError, ValueError):
-            raise ConfigError(f"game.noise must be a number > 0, got {noise!r}") from None
-        if not (np.isfinite(noise) and noise > 0):
-            raise ConfigError(f"game.noise = {noise} is outside the allowed range (0, inf)")
+        noise = checks.number("game.noise", noise, 0.0, low_open=True, high_open=True)
         if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) or bits < 1:
             raise ConfigError(f"game.bits must be a positive integer (the packet length), got {bits!r}")
         tx_price = checks.number("game.tx_price", tx_price, 0.0)

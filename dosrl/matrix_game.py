@@ -12,7 +12,7 @@ stage game of eq. (policy): ``Q(tau, nu, a)`` with the controller on the rows.
   below, the column player's strategy read from its dual; every result is verified.
 * :func:`solve_lp` solves general ``m x n`` games with SciPy's HiGHS, one linear programme per
   game and per player: slow, kept for checking (``method="lp"``).
-* :func:`solve` dispatches: 2x2 -> closed form, one row or one column -> pure, else simplex.
+* :func:`solve` dispatches: 2x2 -> closed form, else simplex (pure saddles answered first).
 * :func:`solve_stage` solves the stage games of every state of G^N, with the forced pair of
   eq. prob_Q at ``N - 1``: the one stage-game solve of the exact solver and every learner.
 
@@ -149,7 +149,6 @@ def _simplex_chunk(P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.T
     T[:, :n, -1] = 1.0
     T[:, n, :m] = -1.0
     basis = (m + torch.arange(n, device=dev)).expand(B, n).clone()
-    done = torch.zeros(B, dtype=torch.bool, device=dev)
     cols = torch.arange(m + n, device=dev)
     big = torch.full((), m + n, device=dev)
     inf = torch.full((), float("inf"), dtype=dt, device=dev)
@@ -209,8 +208,8 @@ def solve_simplex(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
 
     Games with a pure saddle point are answered directly; each other game is shifted and scaled
     to entries in ``[1, 2]`` (the value moves with it), so that the pivots see well-scaled data
-    whatever the costs' magnitude; the arithmetic is float64 for any input dtype. Every returned pair is verified: its exploitability must be within ``1e-10`` of
-    the game's spread of entries. A game that fails the check (none has in the tests) is solved
+    whatever the costs' magnitude; the arithmetic is float64 for any input dtype. Every returned
+    pair is verified: its exploitability must be within ``1e-10`` of the game's spread of entries. A game that fails the check (none has in the tests) is solved
     again by HiGHS, with a warning, rather than returned unverified.
     """
     shape = Q.shape
@@ -224,40 +223,44 @@ def solve_simplex(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     x = torch.nn.functional.one_hot(i_best, m).to(torch.float64)
     y = torch.nn.functional.one_hot(j_best, n).to(torch.float64)
     mixed = torch.nonzero(maximin < minimax).squeeze(1)
-    if mixed.numel() == 0:
-        to = dict(dtype=Q.dtype, device=Q.device)
-        return v.to(**to).reshape(shape[:-2]), x.to(**to).reshape(*shape[:-2], m), y.to(**to).reshape(*shape[:-2], n)
-    G = flat[mixed]
+    if mixed.numel():
+        v[mixed], x[mixed], y[mixed] = _solve_mixed(flat[mixed])
+    to = dict(dtype=Q.dtype, device=Q.device)
+    return v.to(**to).reshape(shape[:-2]), x.to(**to).reshape(*shape[:-2], m), y.to(**to).reshape(*shape[:-2], n)
+
+
+def _solve_mixed(G: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The simplex on games ``G`` (float64, ``[B, m, n]``) that have no pure saddle point,
+    scaled to [1, 2], chunked, and verified (HiGHS, with a warning, for any it cannot certify)."""
+    B, m, n = G.shape
     lo = G.amin((1, 2), keepdim=True)
     spread = G.amax((1, 2), keepdim=True) - lo  # > 0: a game without a saddle is not constant
     P = (G - lo) / spread + 1.0
-    vm = torch.empty(G.shape[0], dtype=torch.float64, device=Q.device)
-    xm = torch.empty(G.shape[0], m, dtype=torch.float64, device=Q.device)
-    ym = torch.empty(G.shape[0], n, dtype=torch.float64, device=Q.device)
-    done = torch.empty(G.shape[0], dtype=torch.bool, device=Q.device)
+    v = torch.empty(B, dtype=torch.float64, device=G.device)
+    x = torch.empty(B, m, dtype=torch.float64, device=G.device)
+    y = torch.empty(B, n, dtype=torch.float64, device=G.device)
+    done = torch.empty(B, dtype=torch.bool, device=G.device)
     chunk = max(4096, _SIMPLEX_ELEMENTS // ((n + 1) * (m + n + 1)))
-    for a in range(0, G.shape[0], chunk):
+    for a in range(0, B, chunk):
         sl = slice(a, a + chunk)
-        vm[sl], xm[sl], ym[sl], done[sl] = _simplex_chunk(P[sl])
-    vm = (vm - 1.0) * spread.view(-1) + lo.view(-1)
-    bad = ~done | ~(exploitability(G, xm, ym) <= _VERIFY_TOL * spread.view(-1))
+        v[sl], x[sl], y[sl], done[sl] = _simplex_chunk(P[sl])
+    v = (v - 1.0) * spread.view(-1) + lo.view(-1)
+    bad = ~done | ~(exploitability(G, x, y) <= _VERIFY_TOL * spread.view(-1))
     if bad.any():
         import warnings
 
         idx = torch.nonzero(bad).squeeze(1)
-        warnings.warn(f"the batched simplex left {idx.numel()} of {flat.shape[0]} games unverified; "
-                      "they were solved by HiGHS instead", RuntimeWarning, stacklevel=2)
-        vm[idx], xm[idx], ym[idx] = solve_lp(G[idx])
-    v[mixed], x[mixed], y[mixed] = vm, xm, ym
-    to = dict(dtype=Q.dtype, device=Q.device)
-    return v.to(**to).reshape(shape[:-2]), x.to(**to).reshape(*shape[:-2], m), y.to(**to).reshape(*shape[:-2], n)
+        warnings.warn(f"the batched simplex left {idx.numel()} of {B} games without a pure saddle unverified; "
+                      "they were solved by HiGHS instead", RuntimeWarning, stacklevel=3)
+        v[idx], x[idx], y[idx] = solve_lp(G[idx])
+    return v, x, y
 
 
 def solve(Q: torch.Tensor, method: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Value and optimal mixed strategies of a batch of zero-sum games (rows minimise).
 
-    ``method``: ``auto`` (2x2 closed form, pure for one row or column, else the batched simplex),
-    ``simplex`` or ``lp`` (HiGHS, for checking)."""
+    ``method``: ``auto`` (2x2 closed form, else the batched simplex, which answers pure saddles,
+    one row or one column included, directly), ``simplex`` or ``lp`` (HiGHS, for checking)."""
     if method not in METHODS:
         raise ValueError(f"method = {method!r} is not one of {list(METHODS)}")
     if Q.dim() < 2:
@@ -265,18 +268,8 @@ def solve(Q: torch.Tensor, method: str = "auto") -> tuple[torch.Tensor, torch.Te
     m, n = Q.shape[-2], Q.shape[-1]
     if method == "lp":
         return solve_lp(Q)
-    if method == "simplex":
-        return solve_simplex(Q)
-    if (m, n) == (2, 2):
+    if method == "auto" and (m, n) == (2, 2):
         return solve_2x2(Q)
-    if m == 1:
-        j = Q[..., 0, :].argmax(-1)
-        y = torch.nn.functional.one_hot(j, n).to(Q.dtype)
-        return Q[..., 0, :].amax(-1), torch.ones(*Q.shape[:-2], 1, dtype=Q.dtype, device=Q.device), y
-    if n == 1:
-        i = Q[..., :, 0].argmin(-1)
-        x = torch.nn.functional.one_hot(i, m).to(Q.dtype)
-        return Q[..., :, 0].amin(-1), x, torch.ones(*Q.shape[:-2], 1, dtype=Q.dtype, device=Q.device)
     return solve_simplex(Q)
 
 

@@ -203,6 +203,11 @@ def _pair_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> float | N
         return None
 
 
+def _next_multiple(steps: int, every: int) -> int:
+    """The first multiple of ``every`` after ``steps``: schedules in env steps survive a resume."""
+    return (steps // every + 1) * every
+
+
 def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
     """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
     the learned pair with the summary fields every learner reports."""
@@ -230,9 +235,9 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
     start = {"env_steps": learner.env_steps, "grad_steps": getattr(learner, "grad_steps", 0)}
     every, ckpt_every = loop.eval_every, loop.checkpoint_every
     fig_every = max(every, settings.steps // 10)
-    next_eval = (learner.env_steps // every + 1) * every
-    next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
-    next_fig = (learner.env_steps // fig_every + 1) * fig_every
+    next_eval = _next_multiple(learner.env_steps, every)
+    next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
+    next_fig = _next_multiple(learner.env_steps, fig_every)
     last_logged = history[-1]["env_steps"] if history else None
 
     def log_point(final: bool = False) -> None:
@@ -250,22 +255,25 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
         mon.scalars(steps, {**{k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"},
                             "train/env_steps_per_s": rate})
         if final or steps >= next_fig:
-            next_fig = (steps // fig_every + 1) * fig_every
+            next_fig = _next_multiple(steps, fig_every)
             mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
                                                                  else None, steps), steps)
             Q = learner.stage_values()
             V = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)[0].numpy()
             mon.figure("q/stage_values", stage_value_figure(Q, V, steps), steps)
 
-    def save() -> None:
+    def save() -> tuple[np.ndarray, np.ndarray, float | None]:
+        """Checkpoint the current pair; returns it with its exact value."""
         x, y = learner.policy()
+        value = _pair_value(game, x, y)
         st = learner.state_dict()
         if not loop.checkpoint_buffer:
             st.pop("buffer", None)
         save_checkpoint(ckpt_path, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
-                        controller=x, attacker=y, value=_pair_value(game, x, y),
-                        learned_estimate=learner.value_estimate, objective=game.objective, config=config,
-                        overrides=overrides, state={"learner": st, "history": history})
+                        controller=x, attacker=y, value=value, learned_estimate=learner.value_estimate,
+                        objective=game.objective, config=config, overrides=overrides,
+                        state={"learner": st, "history": history})
+        return x, y, value
 
     t0 = time.perf_counter()
     stopped = "steps"
@@ -275,19 +283,18 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
             break
         learner.update()
         if learner.env_steps >= next_eval:
-            next_eval = (learner.env_steps // every + 1) * every
+            next_eval = _next_multiple(learner.env_steps, every)
             log_point()
         if learner.env_steps >= next_ckpt:
-            next_ckpt = (learner.env_steps // ckpt_every + 1) * ckpt_every
+            next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
             save()
     train_s = time.perf_counter() - t0
     if last_logged != learner.env_steps:
         log_point(final=True)
-    save()
+    x, y, value = save()
     mon.close()
 
-    x, y = learner.policy()
-    sol = Solution(objective=game.objective, value=_pair_value(game, x, y), controller=x, attacker=y, solve_s=train_s)
+    sol = Solution(objective=game.objective, value=value, controller=x, attacker=y, solve_s=train_s)
     extra = {
         "env_steps": learner.env_steps,
         "train_s": train_s,
