@@ -39,7 +39,8 @@ hydra:
       == Config groups ==
         system   the plant: paper (default), scalar, three_state, integrator
         game     the game G^N: paper (default), lossy, multilevel
-        solver   exact (default: strategy iteration), nash_q (tabular Nash-Q), minimax_dqn (neural minimax-Q)
+        solver   exact (default: strategy iteration), nash_q (tabular Nash-Q), minimax_dqn (neural minimax-Q),
+                 model_based (estimate the game from samples, solve the estimate exactly)
 
       == Main keys ==
         system.A, system.B, system.C     plant x+ = A x + B u + w, y = C x + v (lists of lists)

@@ -22,10 +22,12 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from . import checks
 from .errors import ConfigError
+from .stochastic_game import TabularGame
 from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
 
 __all__ = ["SchedulingGame", "make_game", "sinr_success", "game_from_config", "fingerprint_diff", "OBJECTIVES"]
@@ -132,6 +134,23 @@ class SchedulingGame:
         r = np.einsum("si,sij,sj->s", x, stage, y)
         q = np.einsum("si,ij,sj->s", x, self.success, y)
         return r, q
+
+    def tabular(self) -> TabularGame:
+        """This game as a general :class:`~dosrl.stochastic_game.TabularGame` (its stationary
+        objective): cell ``(s, i, j)`` moves to 0 with ``p_ij`` and to ``n(s)`` otherwise."""
+        if self.objective == "finite":
+            raise ConfigError("a finite-horizon game has no stationary tabular form")
+        N, m, n = self.N, self.n_controller, self.n_attacker
+        cell = np.arange(N * m * n)
+        s = cell // (m * n)
+        p = np.broadcast_to(self.success[None], (N, m, n)).reshape(-1)
+        T = sp.csr_array((np.concatenate([p, 1.0 - p]), (np.concatenate([cell, cell]),
+                                                          np.concatenate([np.zeros_like(s), self.next_state[s]]))),
+                         shape=(N * m * n, N))
+        T.sum_duplicates()
+        T.eliminate_zeros()
+        return TabularGame(self.stage_cost(), T, self.allowed_actions("controller"), self.allowed_actions("attacker"),
+                           eta=1.0 if self.objective == "average" else self.eta)
 
     def signature(self) -> dict:
         """What a policy must match to be played in this game: ``N`` and the action counts."""

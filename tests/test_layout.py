@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 import dosrl
 from dosrl.config import conf_dir, model_config
 from dosrl.solvers.minimax_dqn import DQNSettings
+from dosrl.solvers.model_based import ModelBasedSettings
 from dosrl.solvers.nash_q import NashQSettings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -124,7 +125,8 @@ def test_packages_in_pyproject_cover_the_tree():
     assert found | {"dosrl.conf"} == listed
 
 
-@pytest.mark.parametrize("cls, name", [(NashQSettings, "nash_q"), (DQNSettings, "minimax_dqn")])
+@pytest.mark.parametrize("cls, name", [(NashQSettings, "nash_q"), (DQNSettings, "minimax_dqn"),
+                                       (ModelBasedSettings, "model_based")])
 def test_learner_defaults_are_those_of_the_yaml(cls, name):
     yaml_cfg = OmegaConf.to_container(OmegaConf.load(conf_dir() / "solver" / f"{name}.yaml"))
     defaults = cls().as_dict()

@@ -34,7 +34,7 @@ __all__ = ["solve_command", "main", "SOLVERS"]
 
 # the learners (TorchRL, TensorBoard) and Monte Carlo are imported only by the runs that use
 # them: an exact solve starts seconds sooner (tests/test_layout.py keeps this list true)
-SOLVERS = ("exact", "nash_q", "minimax_dqn")
+SOLVERS = ("exact", "nash_q", "minimax_dqn", "model_based")
 
 
 def run_exact(cfg: DictConfig, game: SchedulingGame) -> tuple[Solution, dict]:

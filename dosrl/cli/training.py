@@ -1,4 +1,4 @@
-"""The one training loop every learner runs under (``solver=nash_q``, ``solver=minimax_dqn``).
+"""The one training loop every learner runs under (``solver=nash_q``, ``minimax_dqn``, ``model_based``).
 
 It builds the learner from the environment alone (:class:`~dosrl.solvers.learning.Learner`),
 ties the learner's objective to ``game.objective``, resumes a checkpoint only when nothing that
@@ -28,6 +28,7 @@ from ..game import SchedulingGame
 from ..solvers.exact import Solution, solve
 from ..solvers.learning import Learner, LearnerSettings
 from ..solvers.minimax_dqn import DQNSettings, MinimaxDQN
+from ..solvers.model_based import ModelBased, ModelBasedSettings
 from ..solvers.nash_q import NashQ, NashQSettings
 from .figures import policy_figure, stage_value_figure
 from .hydra_config import plain, resolved_config, task_overrides
@@ -65,6 +66,11 @@ def _dqn_objective(scfg: dict, game: SchedulingGame) -> dict:
                         {"average": ("average", "double"), "discounted": ("discounted",)})
 
 
+def _model_based_objective(scfg: dict, game: SchedulingGame) -> dict:
+    return _follow_game(scfg, game, "model_based", "objective",
+                        {"average": ("average",), "discounted": ("discounted",)})
+
+
 def _same_eta(scfg: dict, game: SchedulingGame) -> float:
     eta = scfg.get("eta")
     if eta is not None and game.objective == "discounted" and float(eta) != game.eta:
@@ -93,11 +99,19 @@ def _dqn_report(learner, settings, train_s, start) -> dict:
             "variant": settings.variant, "target_updates": learner.target_updates}
 
 
+def _model_based_report(learner, settings, train_s, start) -> dict:
+    visits, allowed = learner.visits(), learner.allowed_cells()
+    return {"learning_objective": settings.objective, "solves": learner.solves,
+            "cells_visited": int((visits[allowed] > 0).sum()), "cells": int(allowed.sum())}
+
+
 LEARNERS = {
     "nash_q": LearnerSpec(NashQSettings, lambda env, s, dev: NashQ(env, s, device=dev), _nash_q_objective,
                           10_000_000, 100_000_000, _nash_q_report),
     "minimax_dqn": LearnerSpec(DQNSettings, lambda env, s, dev: MinimaxDQN(env, s, device=dev), _dqn_objective,
                                1_000_000, 10_000_000, _dqn_report),
+    "model_based": LearnerSpec(ModelBasedSettings, lambda env, s, dev: ModelBased(env, s, device=dev),
+                               _model_based_objective, 50_000, 500_000, _model_based_report),
 }
 
 

@@ -5,16 +5,22 @@
 * ``finite`` — horizon ``K`` by backward dynamic programming (Theorem 1) with the time-varying
   ``S_k``, ``M_k`` and the transient Kalman covariance.
 
-The stationary objectives use strategy iteration on the Shapley operator: each iteration
-evaluates a stationary pair exactly (one ``O(N)`` banded solve, see :mod:`dosrl.evaluate`) and
-re-solves the stage games of the Shapley operator (eq. policy,
+The stationary objectives use strategy iteration on the Shapley operator
+(:func:`dosrl.stochastic_game.strategy_iteration`, the loop every exact solve shares): each
+iteration evaluates a stationary pair exactly (one ``O(N)`` banded solve, see
+:mod:`dosrl.evaluate`) and re-solves the stage games of the Shapley operator (eq. policy,
 :meth:`~dosrl.game.SchedulingGame.shapley`)
 
     Q_s(i, j) = r(s, i, j) + eta (1 - p_ij) u_{n(s)}
 
 until the Shapley residual vanishes (Pollatschek-Avi-Itzhak, with Hoffman-Karp as the
-safeguard: there the controller's reply is an MDP solved by Howard's policy iteration). Unlike relative value iteration this needs no
-``1 / (1 - eta)`` sweeps and is insensitive to near-periodic chains.
+safeguard: there the controller's reply is an MDP solved by Howard's policy iteration). Unlike
+relative value iteration this needs no ``1 / (1 - eta)`` sweeps and is insensitive to
+near-periodic chains.
+
+:func:`solve_tabular` solves any :class:`~dosrl.stochastic_game.TabularGame` the same way, with
+sparse evaluations: an estimated game (``solver=model_based``) or one without the holding-time
+chain's structure.
 """
 
 from __future__ import annotations
@@ -25,12 +31,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .. import matrix_game
+from .. import matrix_game, stochastic_game
 from ..evaluate import chain_values, mdp_policy_iteration, objective_eta
 from ..game import SchedulingGame
+from ..stochastic_game import TabularGame, strategy_iteration
 from ..system import finite_horizon_riccati
 
-__all__ = ["Solution", "solve", "solve_stationary", "solve_finite"]
+__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular"]
 
 
 @dataclass(repr=False)
@@ -72,26 +79,17 @@ def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float 
     stage = game.stage_cost()
     p = game.success
     mask_c = game.allowed_actions("controller")
-    _, x, y = _solve_stage(game, stage)  # myopic start (u = 0)
-    a_c = None
-    method, best, stalls = "pai", np.inf, 0
-    residual = np.inf
-    for it in range(1, max_iter + 1):
-        if method == "pai":
-            W, u = chain_values(*game.pair_chain(x, y, stage), eta)
-        else:  # Hoffman-Karp: the controller best-responds exactly to the attacker's y
-            cost_c = np.einsum("sij,sj->si", stage, y)
-            W, u, a_c = mdp_policy_iteration(cost_c, y @ p.T, eta=eta, maximise=False, mask=mask_c, init=a_c)
-        val, x, y = _solve_stage(game, game.shapley(u, eta, stage))
-        residual = float(np.max(np.abs(val - (u + W)) / (np.abs(u) + abs(W) + 1.0)))
-        if residual <= tol:
-            break
-        if method == "pai":
-            best, stalls = (residual, 0) if residual < 0.5 * best else (best, stalls + 1)
-            if stalls >= 5:
-                method = "hoffman-karp"
-    else:
-        raise RuntimeError(f"strategy iteration did not reach residual {tol} in {max_iter} iterations ({residual:.3g})")
+
+    def controller_reply(y, init):  # Hoffman-Karp: the controller's exact reply to y, an MDP
+        cost_c = np.einsum("sij,sj->si", stage, y)
+        return mdp_policy_iteration(cost_c, y @ p.T, eta=eta, maximise=False, mask=mask_c, init=init)
+
+    x, y, residual, it, method = strategy_iteration(
+        lambda Q: _solve_stage(game, Q),
+        lambda x, y: chain_values(*game.pair_chain(x, y, stage), eta),
+        controller_reply,
+        lambda u: stage if u is None else game.shapley(u, eta, stage),  # u = None: the myopic start
+        tol, max_iter)
     # The stage games' equilibrium at the fixed point, evaluated exactly.
     value, u = chain_values(*game.pair_chain(x, y, stage), eta)
     return Solution(
@@ -135,8 +133,28 @@ def solve_finite(game: SchedulingGame, horizon: int | None = None) -> Solution:
     )
 
 
-def solve(game: SchedulingGame) -> Solution:
-    """Solve ``game`` under its own objective."""
+def solve_tabular(game: TabularGame, tol: float = 1e-11, max_iter: int = 500) -> Solution:
+    """Stationary equilibrium of a general tabular game (:mod:`dosrl.stochastic_game`): an
+    estimated game, or one without the holding-time chain's structure."""
+    sol = stochastic_game.solve(game, tol=tol, max_iter=max_iter)
+    return Solution(
+        objective="average" if game.eta == 1.0 else "discounted",
+        value=sol.value,
+        controller=sol.controller,
+        attacker=sol.attacker,
+        relative_values=sol.relative_values,
+        iterations=sol.iterations,
+        residual=sol.residual,
+        solve_s=sol.solve_s,
+        extra={"method": sol.method},
+    )
+
+
+def solve(game: SchedulingGame | TabularGame) -> Solution:
+    """Solve ``game`` under its own objective (a :class:`~dosrl.stochastic_game.TabularGame`
+    under its ``eta``)."""
+    if isinstance(game, TabularGame):
+        return solve_tabular(game)
     if game.objective == "finite":
         return solve_finite(game)
     return solve_stationary(game)

@@ -108,13 +108,17 @@ def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps, gen: torch.Gener
 
 
 def exploring_restarts(tau_next: torch.Tensor, prob: float, n_states: int,
-                       gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+                       gen: torch.Generator, weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Restart each environment with probability ``prob`` at a uniformly drawn state (so that the
-    rarely visited deep holding times are learned too). Returns ``(next states, restarted)``."""
+    rarely visited deep holding times are learned too), or at one drawn from ``weights`` (one
+    non-negative number per state). Returns ``(next states, restarted)``."""
     if prob <= 0:
         return tau_next, torch.zeros_like(tau_next, dtype=torch.bool)
     u = torch.rand(tau_next.shape, generator=gen, device=tau_next.device, dtype=torch.float64)
-    fresh = torch.randint(0, n_states, tau_next.shape, generator=gen, device=tau_next.device)
+    if weights is None:
+        fresh = torch.randint(0, n_states, tau_next.shape, generator=gen, device=tau_next.device)
+    else:
+        fresh = torch.multinomial(weights, tau_next.numel(), replacement=True, generator=gen).view(tau_next.shape)
     restart = u < prob
     return torch.where(restart, fresh, tau_next), restart
 

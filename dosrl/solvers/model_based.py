@@ -1,0 +1,306 @@
+"""Model-based learning of the equilibrium: estimate the game from what was seen, solve the
+estimate exactly, play it with exploration, repeat (``solver=model_based``).
+
+Built, like Nash-Q, from the environment's :class:`~dosrl.envs.TransitionSampler` alone: the
+learner sees state and action counts, the action masks, and sampled steps
+``(s, i, j) -> (s', cost)``; never ``lam``, ``lam_a``, a cost table or the transition law.
+
+* **The model.** For every visited cell ``(s, i, j)``, the counts of each next state seen from it
+  and the realised costs; the estimate is the empirical law ``P^(s' | s, i, j)`` and the mean
+  realised cost ``r^(s, i, j)``. Nothing about the game's form is assumed beyond that, so the
+  same learner serves single plants, multi-level games and any game the sampler exposes.
+  A cell not seen yet borrows the pooled law and mean cost of the cells seen at its state; a
+  state never stepped from is treated as transient (it returns to state 0), which changes no
+  value of a visited state, since no observed transition leads there.
+* **Solving.** Every ``solve_every`` env steps the estimated game
+  (:class:`~dosrl.stochastic_game.TabularGame`) is solved exactly by strategy iteration. The
+  pair returned (and judged) is the estimate's equilibrium.
+* **Optimism.** A cell seen fewer than ``min_visits`` times gets a confidence bonus
+  ``b = bonus * scale_s * (1 - visits / min_visits)`` (``scale_s``, the spread of the estimated
+  costs at its state): the controller plays the equilibrium of the game with costs ``r^ - b``
+  and the attacker that of ``r^ + b``, each biased in its own favour, so that each tries the
+  actions it knows too little about (the optimistic-Nash-VI idea of Bai & Jin, 2020). Once every
+  cell has ``min_visits`` samples the three games coincide.
+* **Playing.** ``n_envs`` environments play those strategies, epsilon-mixed with uniform
+  exploration decaying linearly, with exploring restarts (``reset_prob`` per step) at states
+  drawn where a sample reduces the estimate's error most: in proportion to the estimated
+  stationary law times the spread of the one-step target there (:meth:`ModelBased._restart_weights`).
+  Near the heavy-tail boundary the value at the shallow states depends on the estimates of many
+  deep states (their costs grow as fast as their probabilities fall), so a sample there is
+  worth more than another one on the equilibrium's path; measured on the paper's game at
+  ``lam_a = 0.35`` this halves the worst NashConv over seeds against uniform restarts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .. import checks, stochastic_game
+from .learning import LearnerSettings, exploring_restarts, linear_epsilon, sample_actions
+
+__all__ = ["ModelBasedSettings", "ModelBased", "OBJECTIVES"]
+
+OBJECTIVES = ("average", "discounted")
+
+
+@dataclass
+class ModelBasedSettings(LearnerSettings):
+    """Everything the learner is tuned by; the defaults are those of
+    ``conf/solver/model_based.yaml`` (a test keeps the two equal)."""
+
+    objective: str = "average"  # average | discounted (eta)
+    eta: float = 1.0 - 1e-8
+    steps: int = 1_000_000  # env steps (all parallel environments together)
+    n_envs: int = 1000  # parallel environments
+    solve_every: int = 50_000  # env steps between exact solves of the estimated game
+    min_visits: int = 20  # cells seen fewer times get an optimism bonus
+    bonus: float = 1.0  # size of that bonus, in units of the spread of the costs at the state
+    eps_start: float = 0.3  # uniform exploration, decaying linearly ...
+    eps_end: float = 0.02
+    eps_decay_steps: int = 500_000
+    reset_prob: float = 0.8  # per-step chance of an exploring restart, at a state drawn where samples matter
+    seed: int = 0
+
+    def validate(self) -> "ModelBasedSettings":
+        checks.choice("solver.objective", self.objective, OBJECTIVES)
+        if self.objective == "discounted":
+            self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
+        for name in ("steps", "n_envs", "solve_every", "min_visits", "eps_decay_steps"):
+            setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
+        self.seed = checks.integer("solver.seed", self.seed, 0)
+        self.bonus = checks.number("solver.bonus", self.bonus, 0.0)
+        for name in ("eps_start", "eps_end", "reset_prob"):
+            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
+        return self
+
+
+class ModelBased:
+    """The learner: counts from sampled transitions, exact solves of the estimate."""
+
+    # Shapley residual of the estimate's solves: far below the estimation error, and above the
+    # stage-game solver's own precision on the spread of an estimated game's costs
+    TOL = 1e-9
+
+    def __init__(self, env, settings: ModelBasedSettings, device="cpu"):
+        self.settings = s = settings.validate()
+        self.sampler = env.transition_sampler()
+        self.device = torch.device(device)
+        S, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
+        self.shape = (S, m, n)
+        self.masks = tuple(mk.cpu().numpy() for mk in self.sampler.masks())
+        self.eta = 1.0 if s.objective == "average" else s.eta
+        # the model: sorted unique keys cell * S + s' with their counts and summed costs
+        self.keys = np.empty(0, dtype=np.int64)
+        self.counts = np.empty(0)
+        self.cost_sum = np.empty(0)
+        self._pending: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.gen = torch.Generator(device=self.device).manual_seed(int(s.seed))
+        self.tau = torch.randint(0, S, (s.n_envs,), generator=self.gen, device=self.device)
+        self.env_steps = 0
+        self.solves = 0
+        self.next_solve = s.solve_every
+        # before the first solve: uniform play over the allowed actions, value unknown
+        self.x, self.y = (mk / mk.sum(-1, keepdims=True) for mk in self.masks)
+        self.x_play, self.y_play = self.x, self.y
+        self.value = float("nan")
+        self.Q = np.zeros(self.shape)
+        self.restart = np.full(S, 1.0 / S)
+        self._play_tables()
+
+    # -- the model ---------------------------------------------------------------------------------
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        keys = torch.cat([k for k, _ in self._pending]).cpu().numpy()
+        costs = torch.cat([c for _, c in self._pending]).cpu().numpy()
+        self._pending = []
+        all_keys = np.concatenate([self.keys, keys])
+        self.keys, inv = np.unique(all_keys, return_inverse=True)
+        self.counts = np.bincount(inv, np.concatenate([self.counts, np.ones(keys.shape[0])]), self.keys.shape[0])
+        self.cost_sum = np.bincount(inv, np.concatenate([self.cost_sum, costs]), self.keys.shape[0])
+
+    def visits(self) -> np.ndarray:
+        """Samples of every cell so far, ``[S, m, n]``."""
+        self._merge()
+        S = self.shape[0]
+        return np.bincount(self.keys // S, self.counts, int(np.prod(self.shape))).reshape(self.shape)
+
+    def allowed_cells(self) -> np.ndarray:
+        """The cells the action masks allow, ``[S, m, n]`` booleans."""
+        mc, ma = self.masks
+        return mc[:, :, None] & ma[:, None, :]
+
+    def estimate(self) -> tuple[stochastic_game.TabularGame, np.ndarray]:
+        """The estimated game (empirical laws and mean costs) and each cell's visit count."""
+        self._merge()
+        S, m, n = self.shape
+        C = S * m * n
+        cell, nxt = self.keys // S, self.keys % S
+        visits = np.bincount(cell, self.counts, C)
+        cost = np.bincount(cell, self.cost_sum, C)
+        state = np.arange(C) // (m * n)
+        # a cell not seen yet: the pooled law and mean cost of the cells seen at its state
+        pooled, pinv = np.unique(cell // (m * n) * S + nxt, return_inverse=True)  # sorted by state
+        p_counts = np.bincount(pinv, self.counts, pooled.shape[0])
+        p_state, p_next = pooled // S, pooled % S
+        s_visits, s_cost = np.bincount(state, visits, S), np.bincount(state, cost, S)
+        mean_cost = cost.sum() / max(visits.sum(), 1.0)
+        seen = visits > 0
+        r = np.where(seen, cost / np.maximum(visits, 1.0),
+                     np.where(s_visits[state] > 0, s_cost[state] / np.maximum(s_visits[state], 1.0), mean_cost))
+        rows, cols, vals = [cell], [nxt], [self.counts / np.maximum(visits[cell], 1.0)]
+        unseen = np.flatnonzero(~seen & (s_visits[state] > 0))
+        start = np.searchsorted(p_state, state[unseen])
+        reps = np.searchsorted(p_state, state[unseen], side="right") - start
+        idx = np.repeat(start - (np.cumsum(reps) - reps), reps) + np.arange(reps.sum())  # the runs start..stop
+        rows.append(np.repeat(unseen, reps))
+        cols.append(p_next[idx])
+        vals.append(p_counts[idx] / s_visits[p_state[idx]])
+        lost = np.flatnonzero(s_visits[state] == 0)  # states never stepped from: back to 0
+        rows.append(lost)
+        cols.append(np.zeros_like(lost))
+        vals.append(np.ones(lost.shape[0]))
+        T = sp.csr_array((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(C, S))
+        game = stochastic_game.TabularGame(r.reshape(S, m, n), T, *self.masks, eta=self.eta)
+        return game, visits.reshape(S, m, n)
+
+    def _bonus(self, game: stochastic_game.TabularGame, visits: np.ndarray) -> np.ndarray:
+        s = self.settings
+        short = np.where(self.allowed_cells(), np.clip(1.0 - visits / s.min_visits, 0.0, 1.0), 0.0)
+        if s.bonus == 0 or not short.any():
+            return np.zeros(self.shape)
+        r = game.cost.reshape(self.shape[0], -1)
+        spread = r.max(1) - r.min(1)
+        scale = np.where(spread > 0, spread, np.abs(r).max(1))
+        return s.bonus * scale[:, None, None] * short
+
+    def _restart_weights(self, game: stochastic_game.TabularGame, u: np.ndarray) -> np.ndarray:
+        """Where exploring restarts go: state ``s`` in proportion to ``mu_s sigma_s``.
+
+        To first order the estimated value's error is ``sum_s mu_s (P^_s - P_s) (c + u)``, whose
+        variance ``sum_s mu_s^2 sigma_s^2 / n_s`` is smallest for ``n_s`` proportional to
+        ``mu_s sigma_s`` (``mu``: the estimate's stationary law, ``sigma_s``: the standard
+        deviation of the one-step target ``c + eta u(s')`` there, over the cells played and a
+        uniform mixture for the deviations NashConv weighs). One restart in ten is drawn
+        uniformly, so that the states the equilibrium seldom visits are learned too."""
+        S, m, n = self.shape
+        C = S * m * n
+        cell, nxt = self.keys // S, self.keys % S
+        visits = np.bincount(cell, self.counts, C)
+        p = self.counts / visits[cell]
+        target = self.cost_sum / self.counts + self.eta * u[nxt]
+        mean = np.bincount(cell, p * target, C)
+        var = np.clip(np.bincount(cell, p * target * target, C) - mean * mean, 0.0, None).reshape(S, m * n)
+        seen = visits.reshape(S, m * n) > 0
+        fill = np.where(seen.any(1), np.where(seen, var, -np.inf).max(1), var.max() if var.size else 0.0)
+        var = np.where(seen, var, fill[:, None])  # an unseen cell: as uncertain as the worst at its state
+        play = 0.5 * (self.x_play[:, :, None] * self.y_play[:, None, :]).reshape(S, -1) + 0.5 / (m * n)
+        sigma = np.sqrt((play * var).sum(1))
+        r, P = stochastic_game.pair_chain(game, self.x, self.y)
+        w = stochastic_game.stationary_distribution(P) * sigma
+        w = w / w.sum() if w.sum() > 0 else np.full(S, 1.0 / S)
+        return 0.9 * w + 0.1 / S
+
+    def refresh(self) -> None:
+        """Solve the estimate (the returned pair) and its optimistic versions (the played pair)."""
+        game, visits = self.estimate()
+        sol = stochastic_game.solve(game, tol=self.TOL)
+        self.x, self.y, self.value = sol.controller, sol.attacker, sol.value
+        self.Q = stochastic_game.shapley(game, sol.relative_values)
+        b = self._bonus(game, visits)
+        if b.any():
+            lo = stochastic_game.TabularGame(game.cost - b, game.transitions, *self.masks, eta=self.eta)
+            hi = stochastic_game.TabularGame(game.cost + b, game.transitions, *self.masks, eta=self.eta)
+            self.x_play = stochastic_game.solve(lo, tol=self.TOL).controller
+            self.y_play = stochastic_game.solve(hi, tol=self.TOL).attacker
+        else:
+            self.x_play, self.y_play = self.x, self.y
+        self.restart = self._restart_weights(game, sol.relative_values)
+        self.solves += 1
+        self._play_tables()
+
+    def _play_tables(self) -> None:
+        to = dict(dtype=torch.float64, device=self.device)
+        self._xp, self._yp = torch.as_tensor(self.x_play, **to), torch.as_tensor(self.y_play, **to)
+        self._restart = torch.as_tensor(self.restart, **to)
+
+    # -- the Learner protocol -------------------------------------------------------------------
+    def policy(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.x.copy(), self.y.copy()
+
+    def stage_values(self) -> np.ndarray:
+        return self.Q.copy()
+
+    @property
+    def value_estimate(self) -> float:
+        """The estimated game's value (``J~``, or ``(1 - eta) V_eta(0)``)."""
+        return self.value
+
+    def epsilon(self) -> float:
+        s = self.settings
+        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
+
+    def diagnostics(self) -> dict:
+        visits = self.visits()[self.allowed_cells()]
+        return {"train/value_estimate": self.value, "train/epsilon": self.epsilon(),
+                "train/cells_visited": float((visits > 0).sum()),
+                "train/cells_below_min_visits": float((visits < self.settings.min_visits).sum()),
+                "train/solves": float(self.solves)}
+
+    def update(self) -> None:
+        s = self.settings
+        S, m, n = self.shape
+        eps = self.epsilon()
+        tau = self.tau
+        a_c = sample_actions(self._xp, tau, eps, self.gen)
+        a_a = sample_actions(self._yp, tau, eps, self.gen)
+        tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
+        self._pending.append((((tau * m + a_c) * n + a_a) * S + tau_next, cost.to(torch.float64)))
+        self.tau, _ = exploring_restarts(tau_next, s.reset_prob, S, self.gen, self._restart)
+        self.env_steps += tau.shape[0]
+        if self.env_steps >= self.next_solve:
+            self.next_solve = (self.env_steps // s.solve_every + 1) * s.solve_every
+            self.refresh()
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        self._merge()  # bookkeeping only: the strategies in play stay those of the last solve
+        return {
+            "keys": torch.from_numpy(self.keys.copy()),
+            "counts": torch.from_numpy(self.counts.copy()),
+            "cost_sum": torch.from_numpy(self.cost_sum.copy()),
+            "strategies": {k: torch.from_numpy(np.asarray(getattr(self, k)).copy())
+                           for k in ("x", "y", "x_play", "y_play", "Q", "restart")},
+            "value": self.value,
+            "tau": self.tau.cpu().clone(),
+            "env_steps": self.env_steps,
+            "solves": self.solves,
+            "next_solve": self.next_solve,
+            "rng": self.gen.get_state(),
+            "env_rng": self.sampler.rng_state(),
+            "settings": self.settings.as_dict(),
+            "shape": tuple(self.shape),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if tuple(state["shape"]) != self.shape:
+            raise ValueError(f"the model-based state was learned on a game of shape {tuple(state['shape'])}, "
+                             f"not {self.shape}")
+        self.keys = state["keys"].numpy().astype(np.int64)
+        self.counts = state["counts"].numpy().astype(np.float64)
+        self.cost_sum = state["cost_sum"].numpy().astype(np.float64)
+        self._pending = []
+        for k, v in state["strategies"].items():
+            setattr(self, k, v.numpy().astype(np.float64))
+        self.value = float(state["value"])
+        self.tau = state["tau"].to(self.device)
+        self.env_steps = int(state["env_steps"])
+        self.solves = int(state["solves"])
+        self.next_solve = int(state["next_solve"])
+        self.gen.set_state(state["rng"])
+        self.sampler.set_rng_state(state["env_rng"])
+        self._play_tables()

@@ -1,0 +1,301 @@
+"""Finite zero-sum stochastic games in tabular form, solved exactly.
+
+A :class:`TabularGame` is the general object the scheduling game is a special case of: states
+``0..S-1``, at every state a stage game with ``m`` controller (row, minimising) and ``n``
+attacker (column, maximising) actions, and for every cell ``(s, i, j)`` an expected stage cost
+``r(s, i, j)`` and a next-state law ``P(. | s, i, j)``, stored as a sparse ``[S m n, S]`` matrix
+(row ``(s m + i) n + j``). It is what a model-based learner estimates from samples and what a
+game without the holding-time chain's structure (a product-state network game) is written as.
+
+Everything here works for any such game, for the average cost (``eta = 1``, unichain: every
+stationary pair has one recurrent class) or a discount ``eta < 1``, in the relative form
+
+    u_s + W = r_s + eta sum_s' P(s' | s) u_s',    u_0 = 0,                       (1)
+
+(``W`` the average cost, or the ``(1 - eta)``-normalised value ``(1 - eta) V_0``): one sparse
+linear solve per stationary pair, whose matrix is ``I - eta P`` with column 0 replaced by ones,
+so that no ``1 / (1 - eta)``-sized number is formed and ``eta = 1`` needs no special case.
+
+* :func:`chain_values` solves (1) for a Markov chain;
+* :func:`evaluate_pair`, :func:`best_response` (Howard's policy iteration on the MDP a fixed
+  opponent leaves) and :func:`nash_conv` judge any stationary pair;
+* :func:`solve` finds an equilibrium by :func:`strategy_iteration` (Pollatschek-Avi-Itzhak,
+  Hoffman-Karp as the safeguard), the loop the scheduling game's own solver shares.
+
+Action masks: at every state each player has either all its actions or exactly one (a forced
+action, as at ``N - 1`` in eq. prob_Q).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse.linalg import spsolve
+
+from . import matrix_game
+
+__all__ = [
+    "TabularGame",
+    "GameSolution",
+    "chain_values",
+    "pair_chain",
+    "stationary_distribution",
+    "shapley",
+    "solve_stage",
+    "mdp_policy_iteration",
+    "evaluate_pair",
+    "best_response",
+    "nash_conv",
+    "strategy_iteration",
+    "solve",
+]
+
+
+def _mask(name: str, mask, shape) -> np.ndarray | None:
+    if mask is None:
+        return None
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {mask.shape}")
+    count = mask.sum(-1)
+    if np.any((count != 1) & (count != shape[1])):
+        raise ValueError(f"{name}: at every state a player has all its actions or exactly one")
+    return None if mask.all() else mask
+
+
+@dataclass(repr=False)
+class TabularGame:
+    """A finite zero-sum stochastic game: ``cost [S, m, n]``, ``transitions [S m n, S]`` (rows
+    are probability vectors), optional action masks ``[S, m]`` / ``[S, n]``, discount ``eta``
+    (1: the average cost)."""
+
+    cost: np.ndarray
+    transitions: sp.csr_array
+    controller_mask: np.ndarray | None = None
+    attacker_mask: np.ndarray | None = None
+    eta: float = 1.0
+    _cache: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        self.cost = np.asarray(self.cost, dtype=np.float64)
+        if self.cost.ndim != 3:
+            raise ValueError(f"cost must be [S, m, n], got shape {self.cost.shape}")
+        S, m, n = self.cost.shape
+        T = sp.csr_array(self.transitions, dtype=np.float64)
+        if T.shape != (S * m * n, S):
+            raise ValueError(f"transitions must be [S m n, S] = {(S * m * n, S)}, got {T.shape}")
+        if T.nnz and (T.data.min() < 0 or np.any(np.abs(T.sum(axis=1) - 1.0) > 1e-9)):
+            raise ValueError("every row of transitions must be a probability vector")
+        self.transitions = T
+        self.controller_mask = _mask("controller_mask", self.controller_mask, (S, m))
+        self.attacker_mask = _mask("attacker_mask", self.attacker_mask, (S, n))
+        if not 0.0 < self.eta <= 1.0:
+            raise ValueError(f"eta must be in (0, 1], got {self.eta}")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.cost.shape
+
+    @property
+    def n_states(self) -> int:
+        return self.cost.shape[0]
+
+    def __repr__(self) -> str:
+        S, m, n = self.shape
+        obj = "average" if self.eta == 1.0 else f"discounted, eta = {self.eta:g}"
+        return f"TabularGame({S} states, {m}x{n} stage games, {self.transitions.nnz} transitions, {obj})"
+
+    def aggregate(self, player: str) -> sp.csr_array:
+        """The 0/1 matrix summing cells ``(s, i, j)`` into the rows of ``player``'s MDP:
+        ``(s, i)`` for the controller, ``(s, j)`` for the attacker."""
+        if player not in self._cache:
+            S, m, n = self.shape
+            s, i, j = np.unravel_index(np.arange(S * m * n), (S, m, n))
+            rows = {"controller": s * m + i, "attacker": s * n + j, "pair": s}[player]
+            k = {"controller": S * m, "attacker": S * n, "pair": S}[player]
+            self._cache[player] = sp.csr_array((np.ones(S * m * n), (rows, np.arange(S * m * n))), shape=(k, S * m * n))
+        return self._cache[player]
+
+
+@dataclass(repr=False)
+class GameSolution:
+    value: float
+    controller: np.ndarray  # [S, m]
+    attacker: np.ndarray  # [S, n]
+    relative_values: np.ndarray
+    iterations: int
+    residual: float
+    method: str
+    solve_s: float = 0.0
+
+    def __repr__(self) -> str:
+        return (f"GameSolution(value = {self.value:.6g}, {self.controller.shape[0]} states, "
+                f"iterations = {self.iterations}, method = {self.method})")
+
+
+def chain_values(r: np.ndarray, P: sp.csr_array, eta: float = 1.0) -> tuple[float, np.ndarray]:
+    """``(W, u)`` of (1) for the chain ``P`` with expected stage costs ``r``."""
+    S = r.shape[0]
+    M = sp.eye_array(S, format="csc") - eta * sp.csc_array(P)
+    M = sp.hstack([sp.csc_array(np.ones((S, 1))), M[:, 1:]], format="csc")
+    z = np.atleast_1d(spsolve(M, r))
+    if not np.all(np.isfinite(z)):
+        raise ValueError("the pair's chain is not unichain (more than one recurrent class): "
+                         "its average cost depends on the start state")
+    u = np.concatenate([[0.0], z[1:]])
+    return float(z[0]), u
+
+
+def stationary_distribution(P: sp.csr_array) -> np.ndarray:
+    """The stationary law ``mu`` of a unichain ``P``: ``mu (I - P) = 0``, ``sum mu = 1``."""
+    S = P.shape[0]
+    M = sp.csr_array(sp.eye_array(S, format="csr") - sp.csr_array(P).T)
+    M = sp.vstack([sp.csr_array(np.ones((1, S))), M[1:]], format="csc")
+    rhs = np.zeros(S)
+    rhs[0] = 1.0
+    mu = np.atleast_1d(spsolve(M, rhs))
+    if not np.all(np.isfinite(mu)):
+        raise ValueError("the chain is not unichain: its stationary law depends on the start state")
+    return np.clip(mu, 0.0, None) / np.clip(mu, 0.0, None).sum()
+
+
+def pair_chain(game: TabularGame, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, sp.csr_array]:
+    """Expected stage cost ``r_s`` and transition matrix of the chain a stationary pair induces."""
+    w = (x[:, :, None] * y[:, None, :]).reshape(-1)
+    r = (w * game.cost.reshape(-1)).reshape(game.n_states, -1).sum(1)
+    P = game.aggregate("pair") @ (game.transitions * w[:, None])
+    return r, sp.csr_array(P)
+
+
+def shapley(game: TabularGame, u: np.ndarray, eta: float | None = None) -> np.ndarray:
+    """The stage games of the Shapley operator: ``Q = r + eta P u``, ``[S, m, n]``."""
+    eta = game.eta if eta is None else eta
+    return game.cost + eta * (game.transitions @ u).reshape(game.shape)
+
+
+def solve_stage(game: TabularGame, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Value and equilibrium strategies of every state's stage game ``Q[s]``, masks applied: a
+    forced player's action is pure and the other best-responds to it."""
+    val, x, y = (t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
+    mc, ma = game.controller_mask, game.attacker_mask
+    if mc is None and ma is None:
+        return val, x, y
+    val, x, y = val.copy(), x.copy(), y.copy()
+    S, m, n = game.shape
+    fc = np.zeros(S, bool) if mc is None else mc.sum(-1) == 1
+    fa = np.zeros(S, bool) if ma is None else ma.sum(-1) == 1
+    for s in np.flatnonzero(fc | fa):
+        i = int(np.argmax(mc[s])) if fc[s] else None
+        j = int(np.argmax(ma[s])) if fa[s] else None
+        if i is None:
+            i = int(np.argmin(Q[s, :, j]))
+        elif j is None:
+            j = int(np.argmax(Q[s, i, :]))
+        val[s], x[s], y[s] = Q[s, i, j], np.eye(m)[i], np.eye(n)[j]
+    return val, x, y
+
+
+def mdp_policy_iteration(cost: np.ndarray, T: sp.csr_array, *, eta: float, maximise: bool,
+                         mask: np.ndarray | None = None, init: np.ndarray | None = None,
+                         max_iter: int = 10_000) -> tuple[float, np.ndarray, np.ndarray]:
+    """Howard's policy iteration for one player: ``cost [S, k]``, ``T [S k, S]`` (row ``s k + a``).
+    Returns ``(W, u, actions)``; each evaluation is one sparse solve of (1)."""
+    S, K = cost.shape
+    sign = -1.0 if maximise else 1.0
+    obj = sign * cost if mask is None else np.where(mask, sign * cost, np.inf)
+    a = np.argmin(obj, axis=1) if init is None else np.asarray(init).copy()
+    rows = np.arange(S)
+    for _ in range(max_iter):
+        W, u = chain_values(cost[rows, a], T[rows * K + a], eta)
+        Qa = obj + sign * eta * (T @ u).reshape(S, K)
+        best = np.argmin(Qa, axis=1)
+        cur = Qa[rows, a]
+        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur) + 1.0)
+        if not improve.any():
+            return W, u, a
+        a = np.where(improve, best, a)
+    raise RuntimeError("policy iteration did not converge")  # pragma: no cover
+
+
+def _reply_mdp(game: TabularGame, policy: np.ndarray, player: str) -> tuple[np.ndarray, sp.csr_array]:
+    """The MDP ``player`` faces when the other plays the stationary ``policy``."""
+    S, m, n = game.shape
+    if player == "controller":  # the attacker's y is fixed
+        w = np.broadcast_to(policy[:, None, :], (S, m, n)).reshape(-1)
+        cost = np.einsum("sij,sj->si", game.cost, policy)
+    else:
+        w = np.broadcast_to(policy[:, :, None], (S, m, n)).reshape(-1)
+        cost = np.einsum("si,sij->sj", policy, game.cost)
+    return cost, sp.csr_array(game.aggregate(player) @ (game.transitions * w[:, None]))
+
+
+def best_response(game: TabularGame, policy: np.ndarray, player: str,
+                  init: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Best response of ``player`` to the other's stationary ``policy``: ``(value, u, actions)``."""
+    cost, T = _reply_mdp(game, policy, player)
+    mask = game.controller_mask if player == "controller" else game.attacker_mask
+    return mdp_policy_iteration(cost, T, eta=game.eta, maximise=player == "attacker", mask=mask, init=init)
+
+
+def evaluate_pair(game: TabularGame, x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+    """``(W, u)`` of a stationary pair."""
+    return chain_values(*pair_chain(game, x, y), game.eta)
+
+
+def nash_conv(game: TabularGame, x: np.ndarray, y: np.ndarray) -> dict:
+    """``max_a J(x, a) - min_c J(c, y)`` (0 at an equilibrium) with the pair's value."""
+    value, _ = evaluate_pair(game, x, y)
+    br_a = best_response(game, x, "attacker")[0]
+    br_c = best_response(game, y, "controller")[0]
+    return {"nash_conv": br_a - br_c, "value": value, "attacker_best_response": br_a,
+            "controller_best_response": br_c}
+
+
+def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Callable, shapley_games: Callable,
+                       tol: float, max_iter: int):
+    """The equilibrium by strategy iteration, for any game given by its operators:
+
+    * ``stage(Q) -> (val, x, y)`` solves every state's stage game;
+    * ``evaluate(x, y) -> (W, u)`` evaluates a pair exactly;
+    * ``controller_reply(y, init) -> (W, u, actions)`` is the controller's exact best response;
+    * ``shapley_games(u) -> Q`` the stage games of the Shapley operator at relative values ``u``.
+
+    Pollatschek-Avi-Itzhak steps first (evaluate the stage equilibria, re-solve the stage
+    games); they converge quadratically on these games but can cycle in general, so a stalled
+    residual switches to Hoffman-Karp (the controller's reply by policy iteration), which cannot.
+    Returns ``(x, y, residual, iterations, method)``; the caller evaluates the final pair.
+    """
+    _, x, y = stage(shapley_games(None))
+    a_c, method, best, stalls, residual = None, "pai", np.inf, 0, np.inf
+    for it in range(1, max_iter + 1):
+        if method == "pai":
+            W, u = evaluate(x, y)
+        else:
+            W, u, a_c = controller_reply(y, a_c)
+        val, x, y = stage(shapley_games(u))
+        residual = float(np.max(np.abs(val - (u + W)) / (np.abs(u) + abs(W) + 1.0)))
+        if residual <= tol:
+            return x, y, residual, it, method
+        if method == "pai":
+            best, stalls = (residual, 0) if residual < 0.5 * best else (best, stalls + 1)
+            if stalls >= 5:
+                method = "hoffman-karp"
+    raise RuntimeError(f"strategy iteration did not reach residual {tol} in {max_iter} iterations ({residual:.3g})")
+
+
+def solve(game: TabularGame, tol: float = 1e-11, max_iter: int = 500) -> GameSolution:
+    """An equilibrium of ``game`` (the stage games of the Shapley fixed point, evaluated exactly)."""
+    t0 = time.perf_counter()
+    x, y, residual, it, method = strategy_iteration(
+        lambda Q: solve_stage(game, Q),
+        lambda x, y: evaluate_pair(game, x, y),
+        lambda y, init: best_response(game, y, "controller", init),
+        lambda u: game.cost if u is None else shapley(game, u),
+        tol, max_iter)
+    value, u = evaluate_pair(game, x, y)
+    return GameSolution(value, x, y, u, it, residual, method, time.perf_counter() - t0)
