@@ -12,7 +12,11 @@ eval:
   seed: 0
   attacker: policy   # policy | best_response (exact, to the controller's policy) | q_learning
   burn_in: null      # null: 0 for scheduling (stationary start), 200 for closed_loop
-  method: fused      # fused (one draw per step, fast) | kernel (the environments' step kernels)
+  method: auto       # auto (importance where the plain estimator's tails are unreliable, else fused) | importance
+                     # (regenerative, channel tilted, cycles weighted by their likelihood ratio) | fused (one draw
+                     # per step, fast) | kernel (the environments' step kernels)
+  tilt: null         # eval.method=importance/auto: arrival probabilities scaled by this, in (0, 1]; null: the tilt
+                     # minimising the estimator's exact variance
   q_learning:        # eval.attacker=q_learning: the attacker learns its reply by RVI Q-learning
     steps: 50000000
     batch: 100000
@@ -43,7 +47,9 @@ hydra:
         eval.env          scheduling (the game G^N) | closed_loop (plant, Kalman filter, channel, LQG controller)
         eval.T            measured steps, spread over eval.batch parallel environments
         eval.attacker     policy | best_response (exact) | q_learning (the attacker learns its reply)
-        eval.method       fused (one draw per step) | kernel (the environments' step kernels)
+        eval.method       auto (default: importance where the heavy tail makes plain simulation unreliable)
+                          | importance (regenerative, tilted channel) | fused (one draw per step) | kernel
+        eval.tilt         importance sampling's arrival-probability scale in (0, 1]; null: chosen exactly
         eval.burn_in      steps discarded first (null: 0 for scheduling, 200 for closed_loop)
       Writes eval.json into the run directory.
 

@@ -136,8 +136,11 @@ def test_heavy_tails_are_flagged(paper_system):
     g = make_game(paper_system, N=50, lam_a=0.4)
     sol = solve_stationary(g)
     with pytest.warns(UserWarning, match="rarely|fewer than 30"):
-        r = monte_carlo(g, sol.controller, sol.attacker, T=10**5, batch=1000)
+        r = monte_carlo(g, sol.controller, sol.attacker, T=10**5, batch=1000, method="fused")
     assert not r.reliable and r.rare_state_share > 0.01
+    # the default (auto) switches to importance sampling there, and it can be trusted
+    r = monte_carlo(g, sol.controller, sol.attacker, T=10**5, batch=1000)
+    assert r.method == "importance" and r.requested_method == "auto" and r.reliable
 
 
 def test_time_varying_policies_are_refused_by_the_modules():

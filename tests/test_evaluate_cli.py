@@ -80,7 +80,7 @@ def _bad_files(tmp_path, checkpoint):
 @pytest.mark.parametrize("case, words", [
     ("missing", "does not exist"), ("foreign", "corrupt or not a dosrl checkpoint"),
     ("tampered", "another game (it differs in cost_controller)"), ("other_N", "N = 50 (this game: 40)"),
-    ("nothing", "nothing to evaluate"), ("bad_env", "eval.env"),
+    ("nothing", "nothing to evaluate"), ("bad_env", "eval.env"), ("bad_tilt", "eval.tilt = 1.5 is outside"),
 ])
 def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
     _bad_files(tmp_path, checkpoint)
@@ -91,6 +91,7 @@ def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
         "other_N": [f"checkpoint={checkpoint}", "game.N=40"],
         "nothing": [],
         "bad_env": [f"checkpoint={checkpoint}", "eval.env=cartpole"],
+        "bad_tilt": [f"checkpoint={checkpoint}", "eval.method=importance", "eval.tilt=1.5"],
     }[case]
     proc = run_eval(tmp_path, *args)
     assert proc.returncode == 2

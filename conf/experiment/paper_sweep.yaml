@@ -15,6 +15,7 @@ post_eval:
   T: 1000000
   batch: 10000
   seed: 0
+  method: auto       # importance sampling where the heavy tail makes the plain estimator unreliable
 skip_existing: true
 threads: 1           # one torch thread per job: the launcher runs jobs side by side
 solver:

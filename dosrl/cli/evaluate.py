@@ -93,7 +93,7 @@ def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacke
     res = monte_carlo(
         game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
         batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"),
-        device=device, method=str(ev_cfg.get("method", "fused")),
+        device=device, method=str(ev_cfg.get("method") or "auto"), tilt=ev_cfg.get("tilt"),
     )
     out = res.as_dict()
     out.update({
@@ -105,6 +105,9 @@ def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacke
         "seed": int(ev_cfg.get("seed", 0)),
         "N": game.N,
         "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
+        # the closed loop does not cap the holding time: its exact prediction is the untruncated one
+        "z_score_untruncated": ((res.avg_cost - res.predicted_cost_untruncated) / res.stderr
+                                if res.stderr > 0 and res.env == "closed_loop" else None),
     })
     return out
 

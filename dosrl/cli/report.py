@@ -158,18 +158,30 @@ def format_eval(r: dict) -> str:
     lines = [
         f"dosrl.evaluate — {r['policy']} on {r['env']} (N = {r['N']})",
         f"  Monte Carlo cost       {r['avg_cost']:.6g} +- {r['stderr']:.3g}  ({r['steps']} steps, {r['batch']} envs, "
-        f"burn-in {r['burn_in']}, method {r['method']})",
+        f"burn-in {r['burn_in']}, method {r['method']}" + (" chosen by auto" if r.get("requested_method") == "auto"
+                                                           and r["method"] != "auto" else "") + ")",
         f"  predicted (exact)      {r['predicted_cost']:.6g}" + ("   [tr(SQ) + J~]" if r["env"] == "closed_loop" else "   [J~]"),
     ]
     if r.get("z_score") is not None:
         lines.append(f"  (MC - exact) / stderr  {r['z_score']:+.2f}")
     if r["env"] == "closed_loop" and r["predicted_cost_untruncated"] != r["predicted_cost"]:
-        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  (the closed loop does not cap tau at N-1)")
+        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  (the closed loop does not cap tau at N-1)"
+                     + (f"; (MC - it) / stderr {r['z_score_untruncated']:+.2f}"
+                        if r.get("z_score_untruncated") is not None else ""))
     lines += [
         f"  p_transmit, p_attack   {r['p_transmit']:.4f}, {r['p_attack']:.4f}",
         f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
         f"  speed                  {r['steps_per_s']:.3g} env-steps/s ({format_seconds(r['seconds'])})",
     ]
+    if r.get("tilt") is not None:
+        lines.append(f"  importance sampling    tilt {r['tilt']:.3g}, {r['cycles']} cycles, effective sample size "
+                     f"{r['ess']:.0f}" + (f", predicted stderr {r['predicted_stderr']:.3g}"
+                                          if r.get("predicted_stderr") is not None else ""))
     if not r["reliable"]:
-        lines.append(f"  warning: {100 * r['rare_state_share']:.1f}% of the value sits in rarely visited states; raise eval.T")
+        if r.get("tilt") is not None:
+            lines.append("  warning: the importance weights are too uneven (effective sample size < 1000) or the "
+                         "tilt's variance is infinite; raise eval.T or leave eval.tilt null")
+        else:
+            lines.append(f"  warning: {100 * r['rare_state_share']:.1f}% of the value sits in rarely visited states; "
+                         "raise eval.T or use eval.method=importance")
     return "\n".join(lines)
