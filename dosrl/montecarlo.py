@@ -1,23 +1,36 @@
 """Monte Carlo evaluation of a tabular policy pair on either environment, with exact predictions.
 
-Two methods sample the same law:
+Three methods sample the same law:
 
 * ``method="kernel"`` calls the environments' own step kernels
   (:class:`~dosrl.envs.SchedulingKernel`, :class:`~dosrl.envs.ClosedLoopKernel`) on raw
   tensors: three uniforms per step (controller, attacker, channel);
-* ``method="fused"`` (the default, 3-5x faster) draws each step's whole outcome — controller
-  action, attacker action and arrival — with one uniform by Walker's alias method over the
-  per-state joint law ``pi_c(i | s) pi_a(j | s) P(arrival | i, j)`` (forced actions at
-  ``N - 1`` included), and for the closed loop with steady gains applies the plant, filter and
-  controller update as one block-linear map given the arrival.
+* ``method="fused"`` (3-5x faster) draws each step's whole outcome — controller action,
+  attacker action and arrival — with one uniform by Walker's alias method over the per-state
+  joint law ``pi_c(i | s) pi_a(j | s) P(arrival | i, j)`` (forced actions at ``N - 1``
+  included), and for the closed loop with steady gains applies the plant, filter and controller
+  update as one block-linear map given the arrival;
+* ``method="importance"``: regenerative importance sampling (:func:`_importance`). The holding
+  time returns to 0 at every arrival, so the average cost is (expected cost of a cycle) /
+  (expected cycle length). Cycles are simulated with the arrival probabilities scaled by a
+  ``tilt`` in (0, 1] (long outages, which carry the heavy tail's cost, become likely), each
+  weighted by its likelihood ratio; only the channel's draws change. The tilt minimises the
+  estimator's exact asymptotic variance (:func:`importance_variance`, :func:`choose_tilt`).
 
-The tests check the two against each other and against the exact predictions. ``T`` steps are
-spread over ``batch`` independent environments of ``ceil(T / batch)`` steps each.
+``method="auto"`` (the default) runs ``importance`` where the plain estimator is unreliable (its
+rare-state share is over 1%, or it would need ten times the steps of the best tilt for the same
+standard error), else ``fused``.
 
-Start-up bias: the holding time starts from the pair's exact stationary law, so the scheduling
-game needs no burn-in; the closed loop additionally discards ``burn_in`` steps while the plant
-and the estimation errors settle. Each environment's time average is then an unbiased batch
-mean, the environments are independent, and the standard error is that of the batch means.
+The tests check the methods against each other and against the exact predictions. ``T`` steps
+are spread over ``batch`` independent environments of ``ceil(T / batch)`` steps each.
+
+Start-up bias: the plain methods draw the holding time from the pair's exact stationary law, so
+the scheduling game needs no burn-in; the closed loop additionally discards ``burn_in`` steps
+while the plant and the estimation errors settle. Each environment's time average is then an
+unbiased batch mean, the environments are independent, and the standard error is that of the
+batch means. Importance sampling starts every environment at a cycle's start and lets the cycle
+in progress at ``T`` finish; its standard error is the ratio estimator's (delta method) over the
+independent environments.
 """
 
 from __future__ import annotations

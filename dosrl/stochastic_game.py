@@ -47,6 +47,7 @@ __all__ = [
     "stationary_distribution",
     "shapley",
     "solve_stage",
+    "howard",
     "mdp_policy_iteration",
     "evaluate_pair",
     "best_response",
@@ -200,6 +201,29 @@ def solve_stage(game: TabularGame, Q: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return val, x, y
 
 
+def howard(obj: np.ndarray, evaluate: Callable, continuation: Callable, init: np.ndarray | None = None,
+           max_iter: int = 10_000) -> tuple[float, np.ndarray, np.ndarray]:
+    """Howard's policy iteration, minimising: ``obj [S, K]`` the signed stage costs (``inf`` where
+    an action is not allowed), ``evaluate(actions) -> (W, u)`` the exact evaluation of a
+    deterministic policy and ``continuation(u) -> [S, K]`` the signed continuation values.
+    Returns ``(W, u, actions)``: the one loop behind both the chain's and the sparse best responses."""
+    S = obj.shape[0]
+    rows = np.arange(S)
+    a = np.argmin(obj, axis=1) if init is None else np.asarray(init).copy()
+    bad = ~np.isfinite(obj[rows, a])
+    a[bad] = np.argmin(obj[bad], axis=1)
+    for _ in range(max_iter):
+        W, u = evaluate(a)
+        Qa = obj + continuation(u)
+        best = np.argmin(Qa, axis=1)
+        cur = Qa[rows, a]
+        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur) + 1.0)
+        if not improve.any():
+            return W, u, a
+        a = np.where(improve, best, a)
+    raise RuntimeError("policy iteration did not converge")  # pragma: no cover
+
+
 def mdp_policy_iteration(cost: np.ndarray, T: sp.csr_array, *, eta: float, maximise: bool,
                          mask: np.ndarray | None = None, init: np.ndarray | None = None,
                          max_iter: int = 10_000) -> tuple[float, np.ndarray, np.ndarray]:
@@ -208,18 +232,9 @@ def mdp_policy_iteration(cost: np.ndarray, T: sp.csr_array, *, eta: float, maxim
     S, K = cost.shape
     sign = -1.0 if maximise else 1.0
     obj = sign * cost if mask is None else np.where(mask, sign * cost, np.inf)
-    a = np.argmin(obj, axis=1) if init is None else np.asarray(init).copy()
     rows = np.arange(S)
-    for _ in range(max_iter):
-        W, u = chain_values(cost[rows, a], T[rows * K + a], eta)
-        Qa = obj + sign * eta * (T @ u).reshape(S, K)
-        best = np.argmin(Qa, axis=1)
-        cur = Qa[rows, a]
-        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur) + 1.0)
-        if not improve.any():
-            return W, u, a
-        a = np.where(improve, best, a)
-    raise RuntimeError("policy iteration did not converge")  # pragma: no cover
+    return howard(obj, lambda a: chain_values(cost[rows, a], T[rows * K + a], eta),
+                  lambda u: sign * eta * (T @ u).reshape(S, K), init, max_iter)
 
 
 def _reply_mdp(game: TabularGame, policy: np.ndarray, player: str) -> tuple[np.ndarray, sp.csr_array]:

@@ -26,6 +26,7 @@ from scipy.linalg import solve_banded
 
 from ..errors import ConfigError
 from ..game import SchedulingGame
+from ..stochastic_game import howard
 
 __all__ = [
     "chain_values",
@@ -151,27 +152,11 @@ def mdp_policy_iteration(
     """
     N, K = cost.shape
     sign = -1.0 if maximise else 1.0
-    obj = sign * cost
-    if mask is not None:
-        obj = np.where(mask, obj, np.inf)
+    obj = sign * cost if mask is None else np.where(mask, sign * cost, np.inf)
     nxt = np.minimum(np.arange(N) + 1, N - 1)
-    a = np.argmin(obj, axis=1) if init is None else np.asarray(init).copy()
-    if mask is not None:
-        bad = ~mask[np.arange(N), a]
-        a[bad] = np.argmin(obj[bad], axis=1)
     rows = np.arange(N)
-    for _ in range(max_iter):
-        W, u = chain_values(cost[rows, a], success[rows, a], eta)
-        Qa = obj + sign * eta * (1.0 - success) * u[nxt][:, None]
-        if mask is not None:
-            Qa = np.where(mask, Qa, np.inf)
-        best = np.argmin(Qa, axis=1)
-        cur = Qa[rows, a]
-        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur) + 1.0)
-        if not improve.any():
-            return W, u, a
-        a = np.where(improve, best, a)
-    raise RuntimeError("policy iteration did not converge")  # pragma: no cover
+    return howard(obj, lambda a: chain_values(cost[rows, a], success[rows, a], eta),
+                  lambda u: sign * eta * (1.0 - success) * u[nxt][:, None], init, max_iter)
 
 
 def best_response(

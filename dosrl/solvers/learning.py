@@ -22,6 +22,7 @@ __all__ = [
     "LearnerSettings",
     "linear_epsilon",
     "sample_actions",
+    "play_step",
     "exploring_restarts",
     "averaged_update",
     "forced_from_masks",
@@ -105,6 +106,14 @@ def sample_actions(probs: torch.Tensor, tau: torch.Tensor, eps, gen: torch.Gener
     # given u < eps, u / eps is again uniform: one draw gives the coin and the action
     uniform = (u[1] / eps * k).long().clamp_(max=k - 1)
     return torch.where(u[1] < eps, uniform, greedy)
+
+
+def play_step(sampler, x: torch.Tensor, y: torch.Tensor, tau: torch.Tensor, eps, gen: torch.Generator):
+    """Both players sample from their per-state strategies (epsilon-uniform), and every
+    environment steps once: ``(tau_next, cost, played a_c, played a_a)``."""
+    a_c = sample_actions(x, tau, eps, gen)
+    a_a = sample_actions(y, tau, eps, gen)
+    return sampler.step(tau, a_c, a_a)
 
 
 def exploring_restarts(tau_next: torch.Tensor, prob: float, n_states: int,

@@ -40,7 +40,7 @@ import scipy.sparse as sp
 import torch
 
 from .. import checks, stochastic_game
-from .learning import LearnerSettings, exploring_restarts, linear_epsilon, sample_actions
+from .learning import LearnerSettings, exploring_restarts, linear_epsilon, play_step
 
 __all__ = ["ModelBasedSettings", "ModelBased", "OBJECTIVES"]
 
@@ -256,9 +256,7 @@ class ModelBased:
         S, m, n = self.shape
         eps = self.epsilon()
         tau = self.tau
-        a_c = sample_actions(self._xp, tau, eps, self.gen)
-        a_a = sample_actions(self._yp, tau, eps, self.gen)
-        tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
+        tau_next, cost, a_c, a_a = play_step(self.sampler, self._xp, self._yp, tau, eps, self.gen)
         self._pending.append((((tau * m + a_c) * n + a_a) * S + tau_next, cost.to(torch.float64)))
         self.tau, _ = exploring_restarts(tau_next, s.reset_prob, S, self.gen, self._restart)
         self.env_steps += tau.shape[0]

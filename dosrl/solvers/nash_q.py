@@ -38,6 +38,7 @@ from .learning import (
     exploring_restarts,
     forced_from_masks,
     linear_epsilon,
+    play_step,
     sample_actions,
 )
 
@@ -128,9 +129,7 @@ class NashQ:
         N, m, n = self.shape
         eps = self.epsilon()
         tau = self.tau
-        a_c = sample_actions(self.x, tau, eps, self.gen)
-        a_a = sample_actions(self.y, tau, eps, self.gen)
-        tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
+        tau_next, cost, a_c, a_a = play_step(self.sampler, self.x, self.y, tau, eps, self.gen)
         if s.objective == "average":
             target = cost + self.V[tau_next] - self.V[0]
         elif s.objective == "discounted":
