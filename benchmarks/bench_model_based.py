@@ -54,14 +54,14 @@ def defaults(cls, name, **kw):
     return cls.from_config(cfg)
 
 
-def steps_to(curve: list[tuple[int, float]], target: float) -> int | None:
-    """The first env-step count after which the relative NashConv stays <= target."""
-    hit = None
-    for steps, nc in curve:
-        if nc <= target:
-            hit = steps if hit is None else hit
-        else:
-            hit = None
+def reach(curve: list[tuple[int, float, float]], target: float) -> tuple[int, float] | tuple[None, None]:
+    """The first (env steps, training seconds) after which the relative NashConv stays <= target."""
+    hit = (None, None)
+    for steps, nc, secs in curve:
+        if nc > target:
+            hit = (None, None)
+        elif hit[0] is None:
+            hit = (steps, secs)
     return hit
 
 
@@ -76,7 +76,7 @@ def model_based_curve(game, value, seed, max_steps):
         train_s += time.perf_counter() - t
         if learner.solves > solves:  # a new estimate was solved: judge the pair it returns
             x, y = learner.policy()
-            curve.append((learner.env_steps, nash_conv(game, x, y)["nash_conv"] / value))
+            curve.append((learner.env_steps, nash_conv(game, x, y)["nash_conv"] / value, train_s))
         if budget_s is None and learner.env_steps >= BUDGET:
             budget_s = train_s
     return curve, budget_s
@@ -85,17 +85,23 @@ def model_based_curve(game, value, seed, max_steps):
 def nash_q_curve(game, value, max_steps):
     learner = NashQ(SchedulingGameEnv(game, seed=1), defaults(NashQSettings, "nash_q", steps=max_steps))
     marks = sorted({int(m) for m in np.geomspace(1e6, max_steps, 16)} | {max_steps})
-    curve, t = [], time.perf_counter()
+    curve, train_s = [], 0.0
     for mark in marks:
+        t = time.perf_counter()
         while learner.env_steps < mark:
             learner.update()
+        train_s += time.perf_counter() - t
         x, y = learner.policy()
-        curve.append((learner.env_steps, nash_conv(game, x, y)["nash_conv"] / value))
-    return curve, time.perf_counter() - t
+        curve.append((learner.env_steps, nash_conv(game, x, y)["nash_conv"] / value, train_s))
+    return curve, train_s
 
 
 def fmt_steps(n):
     return "never" if n is None else f"{n:.2g}"
+
+
+def fmt_secs(s):
+    return "never" if s is None else f"{s:.2g} s"
 
 
 def main() -> None:
@@ -111,8 +117,8 @@ def main() -> None:
 
     print(f"model_based: defaults, seeds 0..{seeds - 1}, NashConv judged after every solve, up to {mb_max:.0e} steps;"
           f" nash_q: defaults, seed 0, up to {nq_max:.0e} steps (2 cores)\n")
-    header = (f"{'game':22s} {'J~':>9s} | {'MB NashConv at 1e6':>22s} {'MB s/1e6':>8s} {'MB steps to 1%':>18s} | "
-              f"{'NQ steps to 1%':>14s} {'NQ at end':>9s} | {'ratio':>6s}")
+    header = (f"{'game':22s} {'J~':>9s} | {'MB NashConv at 1e6':>22s} {'MB s/1e6':>8s} {'MB steps to 1%':>18s} "
+              f"{'MB s to 1%':>10s} | {'NQ steps to 1%':>14s} {'NQ s to 1%':>10s} {'NQ at end':>9s} | {'ratio':>6s}")
     print(header)
     print("-" * len(header))
     cols = min(3, len(games))
@@ -126,30 +132,32 @@ def main() -> None:
             warnings.simplefilter("ignore")
             _, game = build_model(overrides)
         value = solve(game).value
-        at_budget, walls, reach = [], [], []
+        at_budget, walls, hits = [], [], []
         for seed in range(seeds):
             curve, wall = model_based_curve(game, value, seed, mb_max)
-            at_budget.append(next(nc for st, nc in curve if st >= BUDGET))
+            at_budget.append(next(nc for st, nc, _ in curve if st >= BUDGET))
             walls.append(wall)
-            reach.append(steps_to(curve, TARGET))
-            st, nc = zip(*curve)
+            hits.append(reach(curve, TARGET))
+            st, nc, _ = zip(*curve)
             ax.plot(st, np.maximum(nc, FLOOR), color="tab:blue", lw=1, alpha=0.6,
                     label="model_based (one line a seed)" if seed == 0 else None)
         nq, nq_s = nash_q_curve(game, value, nq_max)
-        st, nc = zip(*nq)
+        st, nc, _ = zip(*nq)
         ax.plot(st, np.maximum(nc, FLOOR), color="tab:red", lw=2, label="nash_q")
         ax.axhline(TARGET, color="k", ls=":", lw=1)
         ax.axvline(BUDGET, color="tab:blue", ls=":", lw=1)
         ax.set(xscale="log", yscale="log", title=name, xlabel="env steps")
-        nq_reach = steps_to(nq, TARGET)
-        mb_med = None if any(r is None for r in reach) else float(np.median(reach))
+        nq_reach, nq_secs = reach(nq, TARGET)
+        all_hit = all(h[0] is not None for h in hits)
+        mb_med = float(np.median([h[0] for h in hits])) if all_hit else None
+        mb_secs = float(np.median([h[1] for h in hits])) if all_hit else None
         ratio = f"{nq_reach / mb_med:6.0f}" if nq_reach and mb_med else "   n/a"
-        worst_reach = None if any(r is None for r in reach) else max(reach)
+        worst_reach = max(h[0] for h in hits) if all_hit else None
         med, worst = float(np.median(at_budget)), max(at_budget)
         met &= worst <= TARGET and max(walls) <= 30.0
         print(f"{name:22s} {value:9.2f} | {100 * med:6.2f}% med {100 * worst:6.2f}% max {max(walls):8.1f} "
-              f"{fmt_steps(mb_med):>7s} med {fmt_steps(worst_reach):>6s} max | {fmt_steps(nq_reach):>14s} "
-              f"{100 * nq[-1][1]:8.3f}% | {ratio}", flush=True)
+              f"{fmt_steps(mb_med):>7s} med {fmt_steps(worst_reach):>6s} max {fmt_secs(mb_secs):>10s} | "
+              f"{fmt_steps(nq_reach):>14s} {fmt_secs(nq_secs):>10s} {100 * nq[-1][1]:8.3f}% | {ratio}", flush=True)
     for row in axes:
         row[0].set_ylabel("NashConv / J~")
     axes[0][0].legend(loc="lower left", fontsize=8)
@@ -158,7 +166,8 @@ def main() -> None:
     print(f"\nfigure: {args.out}")
     print(f"targets (every seed <= 1% at 1e6 env steps, within 30 s): {'met' if met else 'NOT met (see the table)'}")
     print("ratio: Nash-Q's env steps to stay <= 1% over model_based's median; MB s/1e6: the slowest seed's "
-          "training time for the first 1e6 steps (exact judging excluded)")
+          "training time for the first 1e6 steps; 's to 1%': training seconds (median seed for MB) until NashConv "
+          "stays <= 1% (exact judging excluded throughout)")
 
 
 if __name__ == "__main__":
