@@ -26,6 +26,8 @@ __all__ = [
     "exploring_restarts",
     "averaged_update",
     "forced_from_masks",
+    "tabular_state",
+    "restore_tabular_state",
 ]
 
 
@@ -152,3 +154,22 @@ def forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | N
     if restricted != [mc.shape[0] - 1] or int(mc[-1].sum()) != 1 or int(ma[-1].sum()) != 1:
         raise ConfigError("the learners support action masks that force one action per player in the last state only")
     return int(mc[-1].nonzero()), int(ma[-1].nonzero())
+
+
+def tabular_state(learner) -> dict:
+    """The checkpoint entries every tabular learner shares: where its environments are, how far
+    it has come, both generators, its settings and the game's shape."""
+    return {"tau": learner.tau.cpu().clone(), "env_steps": learner.env_steps, "rng": learner.gen.get_state(),
+            "env_rng": learner.sampler.rng_state(), "settings": learner.settings.as_dict(),
+            "shape": tuple(learner.shape)}
+
+
+def restore_tabular_state(learner, state: dict, name: str) -> None:
+    """Restore :func:`tabular_state`'s entries, refusing a state learned on another game shape."""
+    if tuple(state["shape"]) != learner.shape:
+        raise ValueError(f"the {name} state was learned on a game of shape {tuple(state['shape'])}, "
+                         f"not {learner.shape}")
+    learner.tau = state["tau"].to(learner.device)
+    learner.env_steps = int(state["env_steps"])
+    learner.gen.set_state(state["rng"])
+    learner.sampler.set_rng_state(state["env_rng"])

@@ -40,7 +40,14 @@ import scipy.sparse as sp
 import torch
 
 from .. import checks, stochastic_game
-from .learning import LearnerSettings, exploring_restarts, linear_epsilon, play_step
+from .learning import (
+    LearnerSettings,
+    exploring_restarts,
+    linear_epsilon,
+    play_step,
+    restore_tabular_state,
+    tabular_state,
+)
 
 __all__ = ["ModelBasedSettings", "ModelBased", "OBJECTIVES"]
 
@@ -274,20 +281,13 @@ class ModelBased:
             "strategies": {k: torch.from_numpy(np.asarray(getattr(self, k)).copy())
                            for k in ("x", "y", "x_play", "y_play", "Q", "restart")},
             "value": self.value,
-            "tau": self.tau.cpu().clone(),
-            "env_steps": self.env_steps,
             "solves": self.solves,
             "next_solve": self.next_solve,
-            "rng": self.gen.get_state(),
-            "env_rng": self.sampler.rng_state(),
-            "settings": self.settings.as_dict(),
-            "shape": tuple(self.shape),
+            **tabular_state(self),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if tuple(state["shape"]) != self.shape:
-            raise ValueError(f"the model-based state was learned on a game of shape {tuple(state['shape'])}, "
-                             f"not {self.shape}")
+        restore_tabular_state(self, state, "model-based")
         self.keys = state["keys"].numpy().astype(np.int64)
         self.counts = state["counts"].numpy().astype(np.float64)
         self.cost_sum = state["cost_sum"].numpy().astype(np.float64)
@@ -295,10 +295,6 @@ class ModelBased:
         for k, v in state["strategies"].items():
             setattr(self, k, v.numpy().astype(np.float64))
         self.value = float(state["value"])
-        self.tau = state["tau"].to(self.device)
-        self.env_steps = int(state["env_steps"])
         self.solves = int(state["solves"])
         self.next_solve = int(state["next_solve"])
-        self.gen.set_state(state["rng"])
-        self.sampler.set_rng_state(state["env_rng"])
         self._play_tables()

@@ -39,7 +39,9 @@ from .learning import (
     forced_from_masks,
     linear_epsilon,
     play_step,
+    restore_tabular_state,
     sample_actions,
+    tabular_state,
 )
 
 __all__ = ["NashQSettings", "NashQ", "QLearningAttacker", "OBJECTIVES"]
@@ -147,25 +149,15 @@ class NashQ:
         return {
             "Q": self.Q.cpu().clone(),
             "counts": self.counts.cpu().clone(),
-            "tau": self.tau.cpu().clone(),
-            "env_steps": self.env_steps,
             "iteration": self.iteration,
-            "rng": self.gen.get_state(),
-            "env_rng": self.sampler.rng_state(),
-            "settings": self.settings.as_dict(),
-            "shape": tuple(self.shape),
+            **tabular_state(self),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if tuple(state["shape"]) != self.shape:
-            raise ValueError(f"the Nash-Q state was learned on a game of shape {tuple(state['shape'])}, not {self.shape}")
+        restore_tabular_state(self, state, "Nash-Q")
         self.Q = state["Q"].to(self.device, torch.float64)
         self.counts = state["counts"].to(self.device, torch.float64)
-        self.tau = state["tau"].to(self.device)
-        self.env_steps = int(state["env_steps"])
         self.iteration = int(state["iteration"])
-        self.gen.set_state(state["rng"])
-        self.sampler.set_rng_state(state["env_rng"])
         self.refresh()
 
 
