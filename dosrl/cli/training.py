@@ -253,9 +253,19 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
     next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
     next_fig = _next_multiple(learner.env_steps, fig_every)
     last_logged = history[-1]["env_steps"] if history else None
+    last_figure = None
+
+    def figures(x: np.ndarray, y: np.ndarray, steps: int) -> None:
+        nonlocal next_fig, last_figure
+        next_fig, last_figure = _next_multiple(steps, fig_every), steps
+        mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
+                                                             else None, steps), steps)
+        Q = learner.stage_values()
+        V = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)[0].numpy()
+        mon.figure("q/stage_values", stage_value_figure(Q, V, steps), steps)
 
     def log_point(final: bool = False) -> None:
-        nonlocal last_logged, next_fig
+        nonlocal last_logged
         steps = learner.env_steps
         x, y = learner.policy()
         point = {"env_steps": steps, **learner.diagnostics(),
@@ -269,12 +279,7 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
         mon.scalars(steps, {**{k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"},
                             "train/env_steps_per_s": rate})
         if final or steps >= next_fig:
-            next_fig = _next_multiple(steps, fig_every)
-            mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
-                                                                 else None, steps), steps)
-            Q = learner.stage_values()
-            V = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)[0].numpy()
-            mon.figure("q/stage_values", stage_value_figure(Q, V, steps), steps)
+            figures(x, y, steps)
 
     def save() -> tuple[np.ndarray, np.ndarray, float | None]:
         """Checkpoint the current pair; returns it with its exact value."""
@@ -305,6 +310,8 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
     train_s = time.perf_counter() - t0
     if last_logged != learner.env_steps:
         log_point(final=True)
+    elif last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
+        figures(*learner.policy(), learner.env_steps)
     x, y, value = save()
     mon.close()
 
