@@ -259,7 +259,8 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
     E1, F1 = end.sum((2, 3)), go.sum((2, 3))
     E2, F2 = (end * d_end).sum((2, 3)), (go * d_go).sum((2, 3))
     E3, F3 = (end * d_end**2).sum((2, 3)), (go * d_go**2).sum((2, 3))
-    stay = (joint * (1.0 - q)).sum((2, 3))  # tilted failure probability
+    # failure probabilities, tilted and the game's own: the cycle lengths E~[L] and E[L]
+    stay = np.concatenate([(joint * (1.0 - q)).sum((2, 3)), (joint * (1.0 - p)).sum((2, 3))])
     with np.errstate(divide="ignore", invalid="ignore"):
         loop = 1.0 - F1[:, -1]
         A = E1[:, -1] / loop
@@ -270,8 +271,7 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
             A, B, C = (E1[:, s_] + F1[:, s_] * A, E2[:, s_] + F2[:, s_] * A + F1[:, s_] * B,
                        E3[:, s_] + F3[:, s_] * A + 2 * F2[:, s_] * B + F1[:, s_] * C)
             L = 1.0 + stay[:, s_] * L
-    ev = evaluate_pair(game, controller, attacker, eta=1.0)
-    cycle = 1.0 / ev.stationary[0]  # E[L]: the mean return time to 0
+    L, cycle = L[:-1], L[-1]  # E[L]: the mean return time to 0
     var = np.where((loop > 0) & np.isfinite(C) & (C >= 0), C * L / cycle**2, np.inf)
     return var, np.where(np.isfinite(L), L, np.inf)
 

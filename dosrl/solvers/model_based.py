@@ -185,7 +185,7 @@ class ModelBased:
         scale = np.where(spread > 0, spread, np.abs(r).max(1))
         return s.bonus * scale[:, None, None] * short
 
-    def _restart_weights(self, game: stochastic_game.TabularGame, u: np.ndarray) -> np.ndarray:
+    def _restart_weights(self, game: stochastic_game.TabularGame, u: np.ndarray, visits: np.ndarray) -> np.ndarray:
         """Where exploring restarts go: state ``s`` in proportion to ``mu_s sigma_s``.
 
         To first order the estimated value's error is ``sum_s mu_s (P^_s - P_s) (c + u)``, whose
@@ -197,7 +197,7 @@ class ModelBased:
         S, m, n = self.shape
         C = S * m * n
         cell, nxt = self.keys // S, self.keys % S
-        visits = np.bincount(cell, self.counts, C)
+        visits = visits.reshape(-1)
         p = self.counts / visits[cell]
         target = self.cost_sum / self.counts + self.eta * u[nxt]
         mean = np.bincount(cell, p * target, C)
@@ -226,7 +226,7 @@ class ModelBased:
             self.y_play = stochastic_game.solve(hi, tol=self.TOL).attacker
         else:
             self.x_play, self.y_play = self.x, self.y
-        self.restart = self._restart_weights(game, sol.relative_values)
+        self.restart = self._restart_weights(game, sol.relative_values, visits)
         self.solves += 1
         self._play_tables()
 
