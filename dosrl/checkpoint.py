@@ -28,7 +28,7 @@ FORMAT = "dosrl-policy"
 VERSION = 2  # 2: game fingerprint, exact value of the pair, learner settings; data-only payload
 
 __all__ = ["save_checkpoint", "load_checkpoint", "check_signature", "check_fingerprint", "atomic_write_json",
-           "CheckpointError", "FORMAT", "VERSION"]
+           "atomic_write_npz", "CheckpointError", "FORMAT", "VERSION"]
 
 
 class CheckpointError(ConfigError):
@@ -53,6 +53,11 @@ def _atomic(path: Path, write) -> None:
 
 def atomic_write_json(path, data: dict) -> None:
     _atomic(Path(path), lambda fh: fh.write((json.dumps(data, indent=2, default=_json_default) + "\n").encode()))
+
+
+def atomic_write_npz(path, **arrays) -> None:
+    """``numpy.savez`` written atomically (a reader never sees half a file)."""
+    _atomic(Path(path), lambda fh: np.savez(fh, **arrays))
 
 
 def _json_default(o):

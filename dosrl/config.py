@@ -22,6 +22,7 @@ from omegaconf import OmegaConf
 
 from .errors import ConfigError
 from .game import SchedulingGame, game_from_config
+from .network import NetworkGame, is_network_config, network_from_config
 from .system import LinearSystem, system_from_config
 
 __all__ = ["conf_dir", "model_config", "build_model", "model_from_config", "MODEL_GROUPS"]
@@ -115,7 +116,7 @@ def model_config(overrides: list[str] | None = None) -> dict:
 
 
 def build_model(overrides: list[str] | None = None, *, system: dict | None = None, game: dict | None = None,
-                warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
+                warn: bool = True) -> tuple[LinearSystem, SchedulingGame | NetworkGame]:
     """The validated system and game of the project's config after ``overrides``, with the keys
     of ``system`` and ``game`` (plain dicts, e.g. ``game=dict(lam_a=0.55)``) set on top."""
     cfg = model_config(overrides)
@@ -124,8 +125,10 @@ def build_model(overrides: list[str] | None = None, *, system: dict | None = Non
     return model_from_config(cfg, warn=warn)
 
 
-def model_from_config(cfg: dict, warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
+def model_from_config(cfg: dict, warn: bool = True) -> tuple[LinearSystem, SchedulingGame | NetworkGame]:
     """The system and game of a resolved config's ``system`` and ``game`` sections (plain dicts,
-    as stored in a checkpoint)."""
+    as stored in a checkpoint); a ``game`` that lists ``plants`` is a :class:`NetworkGame`."""
     sys_ = system_from_config(dict(cfg["system"]))
+    if is_network_config(cfg["game"]):  # game=network: K plants on one channel
+        return sys_, network_from_config(dict(cfg["game"]), dict(cfg["system"]), warn=warn)
     return sys_, game_from_config(dict(cfg["game"]), sys_, warn=warn)

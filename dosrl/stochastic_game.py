@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import gmres, spsolve
 
 from . import matrix_game
 
@@ -139,12 +139,33 @@ class GameSolution:
                 f"iterations = {self.iterations}, method = {self.method})")
 
 
+# Sparse LU up to this many states; restarted GMRES beyond. The chains of product state spaces
+# (network games) are grids in K dimensions, where LU's fill-in explodes (50,625 states: 105 s),
+# while GMRES needs a few dozen matrix products on these fast-mixing chains (0.06 s; 810,000
+# states: 1.7 s).
+DIRECT_MAX_STATES = 20_000
+
+
+def _bordered_solve(M: sp.csr_array, b: np.ndarray) -> np.ndarray:
+    """``M z = b`` for the bordered matrices of (1) and of the stationary law: LU for small
+    systems; GMRES for large ones, whose result is kept only if its residual is at rounding
+    level (else LU, slow but exact)."""
+    if M.shape[0] <= DIRECT_MAX_STATES:
+        return np.atleast_1d(spsolve(sp.csc_array(M), b))
+    # rtol 1e-14: the strategy iteration's Shapley residual (tol 1e-11, relative) needs the
+    # values to ~1e-13; at rtol 1e-13 the value's error is ~1e-10 and the iteration stalls
+    z, info = gmres(sp.csr_array(M), b, rtol=1e-14, atol=0.0, restart=100, maxiter=100)
+    if np.all(np.isfinite(z)) and np.abs(M @ z - b).max() <= 1e-13 * (np.abs(b).max() + 1e-300):
+        return z
+    return np.atleast_1d(spsolve(sp.csc_array(M), b))
+
+
 def chain_values(r: np.ndarray, P: sp.csr_array, eta: float = 1.0) -> tuple[float, np.ndarray]:
     """``(W, u)`` of (1) for the chain ``P`` with expected stage costs ``r``."""
     S = r.shape[0]
     M = sp.eye_array(S, format="csc") - eta * sp.csc_array(P)
     M = sp.hstack([sp.csc_array(np.ones((S, 1))), M[:, 1:]], format="csc")
-    z = np.atleast_1d(spsolve(M, r))
+    z = _bordered_solve(M, r)
     if not np.all(np.isfinite(z)):
         raise ValueError("the pair's chain is not unichain (more than one recurrent class): "
                          "its average cost depends on the start state")
@@ -159,7 +180,7 @@ def stationary_distribution(P: sp.csr_array) -> np.ndarray:
     M = sp.vstack([sp.csr_array(np.ones((1, S))), M[1:]], format="csc")
     rhs = np.zeros(S)
     rhs[0] = 1.0
-    mu = np.atleast_1d(spsolve(M, rhs))
+    mu = _bordered_solve(M, rhs)
     if not np.all(np.isfinite(mu)):
         raise ValueError("the chain is not unichain: its stationary law depends on the start state")
     return np.clip(mu, 0.0, None) / np.clip(mu, 0.0, None).sum()
@@ -217,7 +238,9 @@ def howard(obj: np.ndarray, evaluate: Callable, continuation: Callable, init: np
         Qa = obj + continuation(u)
         best = np.argmin(Qa, axis=1)
         cur = Qa[rows, a]
-        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur) + 1.0)
+        # a norm-wise margin: iterative evaluations (GMRES) are exact to ~1e-14 max |u|, not per
+        # state, and a per-state margin let rounding noise flip near-tied actions forever
+        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur).max() + 1.0)
         if not improve.any():
             return W, u, a
         a = np.where(improve, best, a)
@@ -272,7 +295,7 @@ def nash_conv(game: TabularGame, x: np.ndarray, y: np.ndarray) -> dict:
 
 
 def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Callable, shapley_games: Callable,
-                       tol: float, max_iter: int):
+                       tol: float, max_iter: int, normwise: bool = False):
     """The equilibrium by strategy iteration, for any game given by its operators:
 
     * ``stage(Q) -> (val, x, y)`` solves every state's stage game;
@@ -283,6 +306,9 @@ def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Ca
     Pollatschek-Avi-Itzhak steps first (evaluate the stage equilibria, re-solve the stage
     games); they converge quadratically on these games but can cycle in general, so a stalled
     residual switches to Hoffman-Karp (the controller's reply by policy iteration), which cannot.
+    The residual is relative per state, ``|val_s - (u_s + W)| / (|u_s| + |W| + 1)``, which needs
+    evaluations exact to rounding (LU); ``normwise`` measures it against ``max |u| + |W| + 1``
+    instead, the precision an iterative (GMRES) evaluation gives uniformly over the states.
     Returns ``(x, y, residual, iterations, method)``; the caller evaluates the final pair.
     """
     _, x, y = stage(shapley_games(None))
@@ -293,7 +319,8 @@ def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Ca
         else:
             W, u, a_c = controller_reply(y, a_c)
         val, x, y = stage(shapley_games(u))
-        residual = float(np.max(np.abs(val - (u + W)) / (np.abs(u) + abs(W) + 1.0)))
+        scale = (np.abs(u).max() if normwise else np.abs(u)) + abs(W) + 1.0
+        residual = float(np.max(np.abs(val - (u + W)) / scale))
         if residual <= tol:
             return x, y, residual, it, method
         if method == "pai":
@@ -311,6 +338,6 @@ def solve(game: TabularGame, tol: float = 1e-11, max_iter: int = 500) -> GameSol
         lambda x, y: evaluate_pair(game, x, y),
         lambda y, init: best_response(game, y, "controller", init),
         lambda u: game.cost if u is None else shapley(game, u),
-        tol, max_iter)
+        tol, max_iter, normwise=game.n_states > DIRECT_MAX_STATES)
     value, u = evaluate_pair(game, x, y)
     return GameSolution(value, x, y, u, it, residual, method, time.perf_counter() - t0)

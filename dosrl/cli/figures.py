@@ -6,7 +6,9 @@
 * :func:`stage_value_figure` — the learned ``Q(tau, i, j)`` as a heatmap with a colour bar, and
   ``val Q(tau)`` (TensorBoard ``q/stage_values``);
 * :func:`levels_figure` — for games of more than two levels: the mean transmission and jamming
-  level (the power, in an SINR game) the pair plays at each holding time (``levels.png``).
+  level (the power, in an SINR game) the pair plays at each holding time (``levels.png``);
+* :func:`network_figure` — a two-plant network game's pair over the ``(tau_1, tau_2)`` grid:
+  which sensor is polled and which link is jammed (``network.png``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["policy_figure", "stage_value_figure", "levels_figure", "save_figure"]
+__all__ = ["policy_figure", "stage_value_figure", "levels_figure", "network_figure", "save_figure"]
 
 
 def policy_figure(x: np.ndarray, y: np.ndarray, exact: tuple[np.ndarray, np.ndarray] | None = None, step: int = 0):
@@ -104,3 +106,31 @@ def save_figure(fig, path: Path) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
     return path
+
+
+def network_figure(x: np.ndarray, y: np.ndarray, transmits: np.ndarray, jams: np.ndarray, N: int,
+                   stationary: np.ndarray | None = None, title: str = ""):
+    """``P(sensor k polled | tau_1, tau_2)`` and ``P(link k jammed | tau_1, tau_2)`` of a K = 2 pair,
+    one panel each (rows: tau_1, columns: tau_2; states in row-major order); the stationary
+    law's 99.9% region outlined where given."""
+    poll = (x @ transmits).reshape(N, N, 2)
+    jam = (y @ jams).reshape(N, N, 2)
+    fig, axes = plt.subplots(2, 2, figsize=(8.4, 7.2), dpi=80, sharex=True, sharey=True)
+    panels = [(poll[..., 0], "P(sensor 1 polled)"), (poll[..., 1], "P(sensor 2 polled)"),
+              (jam[..., 0], "P(link 1 jammed)"), (jam[..., 1], "P(link 2 jammed)")]
+    for ax, (img, name) in zip(axes.flat, panels):
+        im = ax.imshow(img, origin="lower", vmin=0.0, vmax=1.0, cmap="viridis", interpolation="nearest")
+        if stationary is not None:
+            mu = stationary.reshape(N, N)
+            order = np.sort(mu.ravel())[::-1]
+            level = order[min(np.searchsorted(np.cumsum(order), 0.999), order.size - 1)]
+            ax.contour(mu >= level, levels=[0.5], colors="w", linewidths=0.8)
+        ax.set_title(name, fontsize=10)
+    for ax in axes[1]:
+        ax.set_xlabel("tau_2 (holding time of plant 2)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("tau_1 (holding time of plant 1)")
+    fig.colorbar(im, ax=axes, shrink=0.8, label="probability")
+    fig.suptitle(title + ("  (white: 99.9% of the stationary mass)" if stationary is not None else ""), fontsize=10)
+    return fig
+

@@ -16,6 +16,7 @@ from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game import SchedulingGame
+from ..network import NetworkGame
 from ..solvers.exact import Solution, solve_finite, solve_stationary
 from .hydra_config import (
     CONF_DIR,
@@ -60,6 +61,8 @@ def solve_command(cfg: DictConfig) -> dict:
         return {"skipped": True}
     post_eval = plain(cfg.post_eval) if cfg.get("post_eval") else None
     ckpt = out / str(cfg.get("checkpoint_name", "policy.pt"))
+    if isinstance(game, NetworkGame):
+        return _network_command(cfg, game, solver, out, ckpt, fingerprint, post_eval)
     if solver == "exact":
         sol, extra = run_exact(cfg, game)
         save_checkpoint(ckpt, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
@@ -93,6 +96,29 @@ def solve_command(cfg: DictConfig) -> dict:
     print(format_report(summary, game), flush=True)
     print(f"  summary: {out / 'summary.json'}", flush=True)
     return {k: v for k, v in summary.items() if not k.startswith("_") and k not in ("policy", "history")}
+
+
+def _network_command(cfg: DictConfig, game: NetworkGame, solver: str, out, ckpt, fingerprint: str,
+                     post_eval: dict | None) -> dict:
+    """``game=network``: K plants on one channel (:mod:`dosrl.cli.network`)."""
+    from .network import format_network_report, run_network
+
+    if solver == "exact":
+        game.check_exact_size()  # before anything is written
+    summary = run_network(cfg, game, solver, out, ckpt)
+    if post_eval:
+        from .evaluate import mc_report
+
+        rep = mc_report(game, summary["_controller"], summary["_attacker"], post_eval, f"checkpoint {ckpt}", summary["nash_conv"],
+                        str(cfg.get("device", "cpu")))
+        write_outputs(out, rep, "eval.json")
+        summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
+    summary["config_hash"] = fingerprint
+    summary["complete"] = True
+    write_outputs(out, summary)  # written last: its presence marks a finished job
+    print(format_network_report(summary, game), flush=True)
+    print(f"  summary: {out / 'summary.json'}", flush=True)
+    return {k: v for k, v in summary.items() if not k.startswith("_") and k != "history"}
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

@@ -34,10 +34,11 @@ import torch
 from .. import matrix_game, stochastic_game
 from ..evaluate import chain_values, mdp_policy_iteration, objective_eta
 from ..game import SchedulingGame
+from ..network import NetworkGame
 from ..stochastic_game import TabularGame, strategy_iteration
 from ..system import finite_horizon_riccati
 
-__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular"]
+__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular", "solve_network"]
 
 
 @dataclass(repr=False)
@@ -150,11 +151,25 @@ def solve_tabular(game: TabularGame, tol: float = 1e-11, max_iter: int = 500) ->
     )
 
 
-def solve(game: SchedulingGame | TabularGame) -> Solution:
+def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) -> Solution:
+    """Stationary equilibrium of a network game on its product state space: strategy iteration
+    with sparse policy evaluation (the renewal trick of the single chain does not apply).
+    Refuses, with one line, a game too large to store (:meth:`NetworkGame.check_exact_size`).
+    Policies are ``[N^K, k]`` over the row-major states."""
+    game.check_exact_size()
+    t0 = time.perf_counter()
+    sol = solve_tabular(game.tabular(), tol=tol, max_iter=max_iter)
+    sol.solve_s = time.perf_counter() - t0
+    return sol
+
+
+def solve(game: SchedulingGame | NetworkGame | TabularGame) -> Solution:
     """Solve ``game`` under its own objective (a :class:`~dosrl.stochastic_game.TabularGame`
     under its ``eta``)."""
     if isinstance(game, TabularGame):
         return solve_tabular(game)
+    if isinstance(game, NetworkGame):
+        return solve_network(game)
     if game.objective == "finite":
         return solve_finite(game)
     return solve_stationary(game)
