@@ -238,9 +238,11 @@ def howard(obj: np.ndarray, evaluate: Callable, continuation: Callable, init: np
         Qa = obj + continuation(u)
         best = np.argmin(Qa, axis=1)
         cur = Qa[rows, a]
-        # a norm-wise margin: iterative evaluations (GMRES) are exact to ~1e-14 max |u|, not per
-        # state, and a per-state margin let rounding noise flip near-tied actions forever
-        improve = Qa[rows, best] < cur - 1e-12 * (np.abs(cur).max() + 1.0)
+        # per state where evaluations are exact to rounding (LU; costs span many orders of
+        # magnitude); norm-wise past DIRECT_MAX_STATES, where GMRES is exact to ~1e-14 max |u|
+        # only and a per-state margin let its noise flip near-tied actions forever
+        scale = np.abs(cur).max() if S > DIRECT_MAX_STATES else np.abs(cur)
+        improve = Qa[rows, best] < cur - 1e-12 * (scale + 1.0)
         if not improve.any():
             return W, u, a
         a = np.where(improve, best, a)

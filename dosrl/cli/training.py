@@ -25,6 +25,7 @@ from ..envs import SchedulingGameEnv
 from ..errors import ConfigError
 from ..evaluate import evaluate_pair, nash_conv, thresholds
 from ..game import SchedulingGame
+from ..network import NetworkGame
 from ..solvers.exact import Solution, solve
 from ..solvers.learning import Learner, LearnerSettings
 from ..solvers.minimax_dqn import DQNSettings, MinimaxDQN
@@ -197,13 +198,19 @@ class ExactReference:
         if not self.active:
             return {}
         try:
-            nc = nash_conv(self.game, x, y)
-            ev = evaluate_pair(self.game, x, y)
+            if isinstance(self.game, NetworkGame):
+                nc, rates = self.game.nash_conv(x, y), self.game.link_rates(x, y)
+                out = {"exact/nash_conv": nc["nash_conv"], "exact/value": nc["value"],
+                       **{f"exact/p_transmit_{k}": p for k, p in enumerate(rates["p_transmit"])},
+                       **{f"exact/p_attack_{k}": p for k, p in enumerate(rates["p_attack"])}}
+            else:
+                nc = nash_conv(self.game, x, y)
+                ev = evaluate_pair(self.game, x, y)
+                out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, "exact/p_transmit": ev.p_transmit,
+                       "exact/p_attack": ev.p_attack}
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
             return {}
-        out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, "exact/p_transmit": ev.p_transmit,
-               "exact/p_attack": ev.p_attack}
         if self.value:
             out["exact/nash_conv_relative"] = nc["nash_conv"] / abs(self.value)
         return out
@@ -212,6 +219,8 @@ class ExactReference:
 def _pair_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> float | None:
     """The exact value of a pair under the game's objective (None if it cannot be computed)."""
     try:
+        if isinstance(game, NetworkGame):
+            return float(game.evaluate_pair(x, y)[0])
         return float(evaluate_pair(game, x, y).value)
     except Exception:  # noqa: BLE001 - reported as null rather than ending the run
         return None
@@ -222,7 +231,7 @@ def _next_multiple(steps: int, every: int) -> int:
     return (steps // every + 1) * every
 
 
-def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
+def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
     """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
     the learned pair with the summary fields every learner reports."""
     spec = LEARNERS[solver]
@@ -255,9 +264,13 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
     last_logged = history[-1]["env_steps"] if history else None
     last_figure = None
 
+    network = isinstance(game, NetworkGame)
+
     def figures(x: np.ndarray, y: np.ndarray, steps: int) -> None:
         nonlocal next_fig, last_figure
         next_fig, last_figure = _next_multiple(steps, fig_every), steps
+        if network:  # the figures plot against one holding time; a network's is network.png
+            return
         mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
                                                              else None, steps), steps)
         Q = learner.stage_values()
@@ -268,8 +281,9 @@ def train(cfg, game: SchedulingGame, out_dir: Path, solver: str) -> tuple[Soluti
         nonlocal last_logged
         steps = learner.env_steps
         x, y = learner.policy()
-        point = {"env_steps": steps, **learner.diagnostics(),
-                 "policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)}
+        point = {"env_steps": steps, **learner.diagnostics()}
+        if not network:
+            point.update({"policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)})
         if reference is not None:
             point.update(reference.judge(x, y))
         history.append(point)

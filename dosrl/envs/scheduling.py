@@ -284,9 +284,12 @@ class TransitionSampler:
         self.n_controller = int(env.action_spec["controller", "action"].space.n)
         self.n_attacker = int(env.action_spec["attacker", "action"].space.n)
         self.device = device
-        taus = torch.arange(self.n_states, device=device)
-        masks = env._masks(taus)
-        self._masks = (masks["controller"], masks["attacker"])
+        if kernel.forced is None:  # every action everywhere: views, not N^K-row tables
+            self._masks = tuple(torch.ones(1, k, dtype=torch.bool, device=device).expand(self.n_states, k)
+                                for k in (self.n_controller, self.n_attacker))
+        else:
+            masks = env._masks(torch.arange(self.n_states, device=device))
+            self._masks = (masks["controller"], masks["attacker"])
 
         def step(tau, a_c, a_a):
             a_c, a_a = kernel.enforce(tau, a_c, a_a)

@@ -9,6 +9,7 @@ Nothing here knows the game: learners see the environment only through its
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -28,6 +29,7 @@ __all__ = [
     "forced_from_masks",
     "tabular_state",
     "restore_tabular_state",
+    "check_table_memory",
 ]
 
 
@@ -147,6 +149,9 @@ def averaged_update(values: torch.Tensor, counts: torch.Tensor, idx: torch.Tenso
 
 def forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | None:
     """The forced pair at the last state read off the action masks the players observe, or None."""
+    if mc.stride(0) == 0 and ma.stride(0) == 0:  # one row for every state (a product space's view)
+        if bool(mc[0].all() and ma[0].all()):
+            return None
     full_c, full_a = mc.all(-1), ma.all(-1)
     if bool(full_c.all() and full_a.all()):
         return None
@@ -173,3 +178,19 @@ def restore_tabular_state(learner, state: dict, name: str) -> None:
     learner.env_steps = int(state["env_steps"])
     learner.gen.set_state(state["rng"])
     learner.sampler.set_rng_state(state["env_rng"])
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory."""
+    return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_table_memory(name: str, n_states: int, m: int, n: int, bytes_per_cell: int) -> None:
+    """Refuse, with one line giving the size, tables of ``n_states x m x n`` cells that would take
+    more than half of this machine's memory (a product state space: ``N^K`` grows fast)."""
+    need, have = n_states * m * n * bytes_per_cell, memory_bytes()
+    if need > have // 2:
+        raise ConfigError(f"{name}: its tables over {n_states:,} states x {m} x {n} actions ({n_states * m * n:,} cells) "
+                          f"need about {need / 2**30:.1f} GiB, more than half of this machine's {have / 2**30:.1f} GiB; "
+                          "use solver=minimax_dqn, which stores no table")
+

@@ -76,12 +76,22 @@ from torchrl.objectives.utils import HardUpdate
 
 from .. import checks, matrix_game
 from ..errors import ConfigError
-from .learning import LearnerSettings, exploring_restarts, forced_from_masks, linear_epsilon, sample_actions
+from .learning import (
+    LearnerSettings,
+    check_table_memory,
+    exploring_restarts,
+    forced_from_masks,
+    linear_epsilon,
+    sample_actions,
+)
 
-__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "features", "retrace_returns"]
+__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "StateCoding", "features", "retrace_returns"]
 
 VARIANTS = ("average", "discounted", "double")
 REGRESSIONS = ("cells", "minibatch")
+# the stage matrices at every state (target, online, averaged: float64) and the stage solver's
+# working set, recomputed at every target update
+MATRIX_BYTES_PER_CELL = 8 * 16
 RHO_PRIOR = 10.0  # pseudo-samples of the target network's Q'(0, a) in the estimate of rho
 
 
@@ -151,6 +161,34 @@ def features(tau: torch.Tensor, N: int, k: int) -> torch.Tensor:
     return torch.cat([u.unsqueeze(-1), z.unsqueeze(-1), torch.cos(ang), torch.sin(ang)], dim=-1)
 
 
+class StateCoding:
+    """What the network reads of a state index: its holding-time vector (``state_shape``, from the
+    sampler: one holding time, or one per link of a network game), per-link :func:`features`
+    concatenated, and the state's depth ``max_k tau_k`` that keys the target statistics (the
+    costs grow with the deepest holding time)."""
+
+    def __init__(self, state_shape, fourier: int, device):
+        self.K, self.N, self.fourier = len(state_shape), int(state_shape[0]), fourier
+        if any(int(d) != self.N for d in state_shape):
+            raise ValueError(f"minimax-DQN needs the same truncation on every link, got state shape {tuple(state_shape)}")
+        self.strides = torch.as_tensor([self.N ** (self.K - 1 - k) for k in range(self.K)], device=device)
+
+    @property
+    def in_features(self) -> int:
+        return self.K * (2 + 2 * self.fourier)
+
+    def taus(self, state: torch.Tensor) -> torch.Tensor:
+        return (state.unsqueeze(-1) // self.strides) % self.N
+
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        if self.K == 1:
+            return features(state, self.N, self.fourier)
+        return features(self.taus(state), self.N, self.fourier).flatten(-2)
+
+    def depth(self, state: torch.Tensor) -> torch.Tensor:
+        return state if self.K == 1 else self.taus(state).amax(-1)
+
+
 class BucketScale(nn.Module):
     """Mean and standard deviation of the targets in log-spaced holding-time buckets,
     interpolated between buckets: ``Q = mu(tau) + sigma(tau) * net(tau)``."""
@@ -205,20 +243,21 @@ class MinimaxQLoss(LossModule):
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
-    def __init__(self, value_network: TensorDictModule, scale: BucketScale, shape, settings: DQNSettings, N: int):
+    def __init__(self, value_network: TensorDictModule, scale: BucketScale, shape, settings: DQNSettings,
+                 coding: StateCoding):
         super().__init__()
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
         self.scale = scale
-        self.shape, self.settings, self.N = shape, settings, N
+        self.shape, self.settings, self.coding = shape, settings, coding
 
     def matrices(self, tau: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Unnormalised ``Q(tau, ., .)`` in float64 from the online (or target) network."""
         m, n = self.shape
-        td = TensorDict({"features": features(tau, self.N, self.settings.fourier)}, batch_size=tau.shape)
+        td = TensorDict({"features": self.coding.features(tau)}, batch_size=tau.shape)
         params = self.target_value_network_params if target else self.value_network_params
         with params.to_module(self.value_network):
             out = self.value_network(td)["q_normalised"].double().view(*tau.shape, m, n)
-        mu, sd = self.scale(tau)
+        mu, sd = self.scale(self.coding.depth(tau))
         return mu[..., None, None] + sd[..., None, None] * out
 
     def forward(self, batch: TensorDict) -> TensorDict:
@@ -226,8 +265,8 @@ class MinimaxQLoss(LossModule):
         transition, or (``regression=cells``) of every visited cell of each state in the batch,
         weighted by ``batch["weight"]``, the number of its stored targets."""
         tau = batch["tau"]
-        mu, sd = self.scale(tau)
-        td = TensorDict({"features": features(tau, self.N, self.settings.fourier)}, batch_size=tau.shape)
+        mu, sd = self.scale(self.coding.depth(tau))
+        td = TensorDict({"features": self.coding.features(tau)}, batch_size=tau.shape)
         with self.value_network_params.to_module(self.value_network):
             pred = self.value_network(td)["q_normalised"]
         # squared error, not Huber: the targets' noise is skewed (rare deep excursions), and a
@@ -258,11 +297,13 @@ class MinimaxDQN:
         # long traces (exploratory actions cut the Retrace traces)
         self.eps_power = 1.0 + s.eps_alpha * torch.linspace(0.0, 1.0, s.n_envs, dtype=torch.float64, device=self.device)
         torch.manual_seed(s.seed)
-        mlp = MLP(in_features=2 + 2 * s.fourier, out_features=m * n, depth=s.depth, num_cells=s.hidden,
+        check_table_memory("solver=minimax_dqn", N, m, n, MATRIX_BYTES_PER_CELL)
+        self.coding = StateCoding(getattr(self.sampler, "state_shape", (N,)), s.fourier, self.device)
+        mlp = MLP(in_features=self.coding.in_features, out_features=m * n, depth=s.depth, num_cells=s.hidden,
                   activation_class=nn.SiLU, device=self.device)
         self.network = TensorDictModule(mlp, in_keys=["features"], out_keys=["q_normalised"])
-        self.scale = BucketScale(N, s.buckets).to(self.device)
-        self.loss = MinimaxQLoss(self.network, self.scale, self.shape, s, N)
+        self.scale = BucketScale(self.coding.N, s.buckets).to(self.device)
+        self.loss = MinimaxQLoss(self.network, self.scale, self.shape, s, self.coding)
         self.updater = HardUpdate(self.loss, value_network_update_interval=1)  # one copy per call
         self.optim = torch.optim.Adam(self.loss.value_network_params.values(True, True), lr=s.lr)
         self.gen = torch.Generator(device=self.device).manual_seed(s.seed)
@@ -406,9 +447,10 @@ class MinimaxDQN:
             # whose heavy tails would make sigma far larger than the precision the policy needs
             self.cells = c = self.cell_means(tau.reshape(-1), a_c.reshape(-1), a_a.reshape(-1), target.reshape(-1))
             seen = c["weight"] > 0
-            self.scale.fit(c["tau"].unsqueeze(-1).expand_as(seen)[seen], c["target"][seen], c["weight"][seen])
+            depth = self.coding.depth(c["tau"])
+            self.scale.fit(depth.unsqueeze(-1).expand_as(seen)[seen], c["target"][seen], c["weight"][seen])
         else:
-            self.scale.fit(tau.reshape(-1), target.reshape(-1))
+            self.scale.fit(self.coding.depth(tau.reshape(-1)), target.reshape(-1))
 
     def cell_means(self, tau, a_c, a_a, target) -> TensorDict:
         """Every visited state with the count and mean target of each of its ``m x n`` cells. The

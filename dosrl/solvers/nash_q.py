@@ -35,6 +35,7 @@ from .. import checks, matrix_game
 from .learning import (
     LearnerSettings,
     averaged_update,
+    check_table_memory,
     exploring_restarts,
     forced_from_masks,
     linear_epsilon,
@@ -47,6 +48,8 @@ from .learning import (
 __all__ = ["NashQSettings", "NashQ", "QLearningAttacker", "OBJECTIVES"]
 
 OBJECTIVES = ("average", "discounted", "discounted_plain")
+# Q and the visit counts (float64), and the batched stage solver's working set at every state
+TABLE_BYTES_PER_CELL = 8 * 12
 
 
 @dataclass
@@ -87,6 +90,7 @@ class NashQ:
         self.device = torch.device(device)
         N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
         self.shape = (N, m, n)
+        check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
         self.forced = forced_from_masks(*self.sampler.masks())
         self.Q = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.counts = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
@@ -97,8 +101,15 @@ class NashQ:
         self.refresh()
 
     # -- policies ------------------------------------------------------------------------------
-    def refresh(self) -> None:
-        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+    def refresh(self, states: torch.Tensor | None = None) -> None:
+        """Re-solve the stage games of ``states`` (all of them by default). Only the states a batch
+        updated change, and on a product state space (a network game: no forced state) most are
+        untouched, so only those are solved again."""
+        if states is None or self.forced is not None or 2 * states.numel() > self.shape[0]:
+            self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+            return
+        V, x, y = matrix_game.solve(self.Q.view(self.shape)[states])
+        self.V[states], self.x[states], self.y[states] = V, x, y
 
     def policy(self) -> tuple[np.ndarray, np.ndarray]:
         """The stage-game equilibria of the current ``Q`` (eq. policy) at every state."""
@@ -142,7 +153,7 @@ class NashQ:
         self.tau, _ = exploring_restarts(tau_next, s.reset_prob, N, self.gen)
         self.env_steps += tau.shape[0]
         self.iteration += 1
-        self.refresh()
+        self.refresh(torch.unique(tau))
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
