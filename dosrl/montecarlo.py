@@ -44,13 +44,15 @@ import numpy as np
 import torch
 
 from . import checks
-from .envs import ClosedLoopKernel, SchedulingKernel
+from .envs import ClosedLoopKernel, NetworkKernel, NetworkLoopKernel, SchedulingKernel
 from .errors import ConfigError
 from .evaluate import evaluate_pair, rare_state_share, untruncated_value
 from .game import SchedulingGame
+from .network import NetworkGame
 from .policies import cdf_table, inverse_cdf
 
-__all__ = ["MCResult", "monte_carlo", "importance_variance", "choose_tilt", "DEFAULT_BURN_IN", "METHODS"]
+__all__ = ["MCResult", "monte_carlo", "network_monte_carlo", "importance_variance", "choose_tilt", "DEFAULT_BURN_IN",
+           "METHODS"]
 
 METHODS = ("auto", "importance", "fused", "kernel")
 
@@ -576,3 +578,77 @@ def _importance_result(game, controller, attacker, env, T, batch, steps, burn_in
         cycles=cycles,
         predicted_stderr=float(np.sqrt(var[0] / max(steps * batch, 1))) if np.isfinite(var[0]) else None,
     )
+
+
+# ------------------------------------------------------------------------------------------------
+# Network games (game=network): the environments' own kernels on the product state space
+
+
+def network_monte_carlo(game: NetworkGame, controller: np.ndarray, attacker: np.ndarray, *, env: str = "scheduling",
+                        T: int = 1_000_000, batch: int = 10_000, seed: int = 0, burn_in: int | None = None,
+                        device: str = "cpu") -> dict:
+    """Average cost of a stationary pair ``[N^K, k]`` of a network game over ``T`` steps, with the
+    exact prediction: ``J~`` on ``scheduling`` (:class:`~dosrl.envs.NetworkKernel`), ``sum_k
+    tr(S_k Q_k) + J~`` on ``closed_loop`` (:class:`~dosrl.envs.NetworkLoopKernel`, holding times
+    uncapped). Environments start from the pair's exact stationary law (the closed loop then
+    discards ``burn_in`` steps while the plants settle); the standard error is that of the
+    independent environments' batch means."""
+    checks.choice("eval.env", env, sorted(DEFAULT_BURN_IN))
+    T, batch = checks.integer("eval.T", T), checks.integer("eval.batch", batch)
+    burn_in = checks.integer("eval.burn_in", burn_in, 0, allow_none=True)
+    x, y = np.asarray(controller, dtype=np.float64), np.asarray(attacker, dtype=np.float64)
+    if x.shape != (game.n_states, game.n_controller) or y.shape != (game.n_states, game.n_attacker):
+        raise ConfigError(f"the policies must be [{game.n_states}, {game.n_controller}] and [{game.n_states}, "
+                          f"{game.n_attacker}] for this network game, got {list(x.shape)} and {list(y.shape)}")
+    t0 = time.perf_counter()
+    value, _ = game.evaluate_pair(x, y)
+    rates = game.link_rates(x, y)
+    burn_in = DEFAULT_BURN_IN[env] if burn_in is None else int(burn_in)
+    batch = min(batch, T)
+    steps = math.ceil(T / batch)
+    dev = torch.device(device)
+    gen = torch.Generator(device=dev).manual_seed(int(seed))
+    cdf_c = cdf_table(torch.as_tensor(x, device=dev))
+    cdf_a = cdf_table(torch.as_tensor(y, device=dev))
+    mu = torch.as_tensor(rates["stationary"], device=dev)
+    state = torch.multinomial(mu, batch, replacement=True, generator=gen)
+    lqg = float(sum(p.lqg_constant for p in game.plants)) if env == "closed_loop" else 0.0
+    total = torch.zeros(batch, dtype=torch.float64, device=dev)
+    tx = torch.zeros(game.K, dtype=torch.float64, device=dev)
+    jam = torch.zeros(game.K, dtype=torch.float64, device=dev)
+    T_c = torch.as_tensor(game.transmits(), dtype=torch.float64, device=dev)
+    J_a = torch.as_tensor(game.jams(), dtype=torch.float64, device=dev)
+    if env == "scheduling":
+        kernel, burn_in = NetworkKernel(game, dev), 0
+    else:
+        loop = NetworkLoopKernel(game, dev)
+        loops = loop.initial_state((batch,), gen)
+        tau = loop.sched.taus(state)
+        k = torch.zeros(batch, dtype=torch.int64, device=dev)
+    for t in range(burn_in + steps):
+        u = torch.rand(2, batch, generator=gen, device=dev, dtype=torch.float64)
+        a_c, a_a = inverse_cdf(cdf_c, state, u[0]), inverse_cdf(cdf_a, state, u[1])
+        if env == "scheduling":
+            draws = torch.rand(batch, game.K, generator=gen, device=dev, dtype=torch.float64)
+            state, cost, _ = kernel.step(state, a_c, a_a, draws)
+        else:
+            loops, tau, cost, _ = loop.step(loops, tau, k, a_c, a_a, gen)
+            k = k + 1
+            state = loop.state_index(tau)
+        if t >= burn_in:
+            total += cost
+            tx += T_c[a_c].sum(0)
+            jam += J_a[a_a].sum(0)
+    means = total / steps
+    avg = float(means.mean())
+    stderr = float(means.std(unbiased=True) / math.sqrt(batch)) if batch > 1 else float("nan")
+    predicted = lqg + value
+    n = steps * batch
+    seconds = time.perf_counter() - t0
+    return {"env": env, "avg_cost": avg, "stderr": stderr, "predicted_cost": predicted, "exact_value": value,
+            "lqg_constant": lqg, "z_score": (avg - predicted) / stderr if stderr > 0 else None,
+            "p_transmit": (tx / n).tolist(), "p_attack": (jam / n).tolist(),
+            "p_transmit_exact": rates["p_transmit"], "p_attack_exact": rates["p_attack"],
+            "steps": n, "batch": batch, "burn_in": burn_in, "seed": int(seed), "seconds": seconds,
+            "steps_per_s": (burn_in + steps) * batch / max(seconds, 1e-9), "method": "kernel", "N": game.N,
+            "K": game.K, "state_shape": list(game.state_shape)}
