@@ -38,7 +38,7 @@ hydra:
 
       == Config groups ==
         system   the plant: paper (default), scalar, three_state, integrator
-        game     the game G^N: paper (default), lossy, multilevel, sinr
+        game     the game G^N: paper (default), lossy, multilevel, sinr, network (K plants on one channel)
         solver   exact (default: strategy iteration), nash_q (tabular Nash-Q), minimax_dqn (neural minimax-Q),
                  model_based (estimate the game from samples, solve the estimate exactly)
 
