@@ -144,19 +144,26 @@ class GameSolution:
 # while GMRES needs a few dozen matrix products on these fast-mixing chains (0.06 s; 810,000
 # states: 1.7 s).
 DIRECT_MAX_STATES = 20_000
+LU_FALLBACK_MAX_STATES = 100_000  # past this, a GMRES failure is an error, not a (very) slow LU
 
 
 def _bordered_solve(M: sp.csr_array, b: np.ndarray) -> np.ndarray:
     """``M z = b`` for the bordered matrices of (1) and of the stationary law: LU for small
     systems; GMRES for large ones, whose result is kept only if its residual is at rounding
-    level (else LU, slow but exact)."""
+    level (else LU, slow but exact, up to ``LU_FALLBACK_MAX_STATES``; an error beyond)."""
     if M.shape[0] <= DIRECT_MAX_STATES:
         return np.atleast_1d(spsolve(sp.csc_array(M), b))
     # rtol 1e-14: the strategy iteration's Shapley residual (tol 1e-11, relative) needs the
     # values to ~1e-13; at rtol 1e-13 the value's error is ~1e-10 and the iteration stalls
     z, info = gmres(sp.csr_array(M), b, rtol=1e-14, atol=0.0, restart=100, maxiter=100)
-    if np.all(np.isfinite(z)) and np.abs(M @ z - b).max() <= 1e-13 * (np.abs(b).max() + 1e-300):
+    # the check is in the max-norm, GMRES's rtol in the 2-norm: 1e-12 leaves room for the
+    # difference (a K = 4, N = 30 best response stopped at 1.9e-13)
+    residual = np.abs(M @ z - b).max() / (np.abs(b).max() + 1e-300)
+    if np.all(np.isfinite(z)) and residual <= 1e-12:
         return z
+    if M.shape[0] > LU_FALLBACK_MAX_STATES:  # LU would take hours here: say so instead
+        raise ValueError(f"GMRES did not solve the {M.shape[0]:,}-state evaluation to rounding (relative residual "
+                         f"{residual:.2g} after {100 * 100} iterations)")
     return np.atleast_1d(spsolve(sp.csc_array(M), b))
 
 
