@@ -18,7 +18,7 @@ from ..checkpoint import atomic_write_npz, save_checkpoint
 from ..network import NetworkGame
 from ..solvers.exact import solve_network
 from .hydra_config import plain, resolved_config, task_overrides
-from .report import format_seconds
+from .report import time_line
 
 __all__ = ["run_network", "network_summary", "format_network_report", "POLICY_FILE"]
 
@@ -83,8 +83,7 @@ def format_network_report(summary: dict, game: NetworkGame) -> str:
         f"  NashConv                 {summary['nash_conv']:.3g}",
         f"  p_transmit per link      {links}",
         f"  p_attack per link        {jams}",
-        f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
-        + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary else ""),
+        time_line(summary),
         f"  policy: {summary['policy_file']}",
         f"  checkpoint: {summary['checkpoint']}",
     ]

@@ -13,7 +13,7 @@ from ..evaluate import policy_summary
 from ..game import SchedulingGame
 from ..system import LinearSystem
 
-__all__ = ["make_summary", "format_report", "format_eval", "format_seconds", "write_outputs"]
+__all__ = ["make_summary", "format_report", "format_eval", "format_seconds", "time_line", "write_outputs"]
 
 
 def format_seconds(s: float) -> str:
@@ -72,6 +72,13 @@ def make_summary(cfg: DictConfig, system: LinearSystem, game: SchedulingGame, so
     return summary
 
 
+def time_line(summary: dict) -> str:
+    """The report's line of solve or training time (with the env steps and what stopped a learner)."""
+    return (f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
+            + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary
+               else ""))
+
+
 def _fmt(v) -> str:
     return "-" if v is None else str(v)
 
@@ -99,8 +106,7 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
         *([f"  mean level (c, a)        {summary['mean_level_controller']:.4f}, {summary['mean_level_attacker']:.4f}"]
           if summary.get("mean_level_controller") is not None and game.success.shape != (2, 2) else []),
         f"  thresholds (c, a)        {_fmt(summary['thresholds']['controller'])}, {_fmt(summary['thresholds']['attacker'])}",
-        f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
-        + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary else ""),
+        time_line(summary),
     ]
     if game.success.shape != (2, 2):
         rows = np.array2string(game.success, precision=4, suppress_small=True).splitlines()
