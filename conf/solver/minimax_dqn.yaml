@@ -3,7 +3,7 @@
 name: minimax_dqn
 variant: null           # null: game.objective | average (RVI) | discounted (relative form, eta) | double (online picks, target scores)
 eta: null               # must be null or game.eta: the learned pair is judged under game.eta
-steps: 8000000          # env steps (all parallel environments); about 2.3 minutes on the paper game, 2 cores
+steps: null             # env steps (all parallel environments); null: until solver.time_limit if one is set, else 8e6
 n_envs: 1024
 buffer_size: 4194304    # transitions, stored time-major as [buffer_size // n_envs, n_envs]
 regression: cells       # cells: exact least squares on every stored target | minibatch: sampled transitions
@@ -24,6 +24,7 @@ buckets: 48             # log-spaced holding-time buckets of the target normalis
 warmup_steps: 100000
 grad_clip: 10.0
 policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage equilibria are the policy
+level_fraction: 0.125   # share of the environments that play the pair unexplored and unrestarted, measuring the average-cost level
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000

@@ -2,13 +2,14 @@
 name: nash_q
 objective: null           # null: game.objective | average (RVI: c + V(s') - V(0)) | discounted (c + eta V(s') - V(0)) | discounted_plain
 eta: null                 # must be null or game.eta: the learned pair is judged under game.eta
-steps: 300000000          # env-steps budget (about 30-40 s on 2 cores)
+steps: null               # env-steps budget; null: until solver.time_limit if one is set, else 3e8 (about 30-40 s on 2 cores)
 batch: 100000             # parallel environments
 omega: 0.7                # step size 1 / n^omega per (state, joint action)
 eps_start: 0.2            # uniform exploration, decaying linearly (GLIE) ...
 eps_end: 0.01
 eps_decay_steps: 200000000
 reset_prob: 0.1           # exploring restarts: reach the rarely visited deep holding times
+level_fraction: 0.125     # share of the batch that plays the learned pair unexplored, measuring the average-cost level (objective=average)
 seed: 0
 eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
 checkpoint_every: 100000000

@@ -80,6 +80,9 @@ def _same_eta(scfg: dict, game: SchedulingGame) -> float:
     return game.eta
 
 
+UNBOUNDED_STEPS = 2**62  # the step budget of a run that solver.time_limit alone ends
+
+
 @dataclasses.dataclass(frozen=True)
 class LearnerSpec:
     settings: type[LearnerSettings]
@@ -236,8 +239,11 @@ def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -
     the learned pair with the summary fields every learner reports."""
     spec = LEARNERS[solver]
     scfg = plain(cfg.solver)
-    settings = spec.settings.from_config(scfg, **spec.objective(scfg, game))
     loop = LoopSettings.from_config(scfg, spec)
+    # solver.steps = null: a time-limited run goes until its time limit; without one, the
+    # learner's own default budget
+    unbounded = scfg.get("steps") is None and loop.time_limit is not None
+    settings = spec.settings.from_config(scfg, **spec.objective(scfg, game), steps=UNBOUNDED_STEPS if unbounded else None)
     device = str(cfg.get("device", "cpu"))
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
@@ -253,11 +259,11 @@ def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -
         exact_pair = (reference.solution.controller, reference.solution.attacker)
     ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
     config, overrides = resolved_config(cfg), task_overrides()
-    mon = Monitor(out_dir, solver, settings.steps, learner.env_steps, progress=loop.progress)
+    mon = Monitor(out_dir, solver, None if unbounded else settings.steps, learner.env_steps, progress=loop.progress)
 
     start = {"env_steps": learner.env_steps, "grad_steps": getattr(learner, "grad_steps", 0)}
     every, ckpt_every = loop.eval_every, loop.checkpoint_every
-    fig_every = max(every, settings.steps // 10)
+    fig_every = max(every, (100 * every if unbounded else settings.steps) // 10)
     next_eval = _next_multiple(learner.env_steps, every)
     next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
     next_fig = _next_multiple(learner.env_steps, fig_every)

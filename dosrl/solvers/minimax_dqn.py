@@ -78,6 +78,7 @@ from .. import checks, matrix_game
 from ..errors import ConfigError
 from .learning import (
     LearnerSettings,
+    OnPolicyLevel,
     check_table_memory,
     exploring_restarts,
     forced_from_masks,
@@ -123,6 +124,7 @@ class DQNSettings(LearnerSettings):
     warmup_steps: int = 100_000
     grad_clip: float = 10.0
     policy_average: float = 0.1  # Polyak rate, per target update, of the Q whose equilibria are the policy
+    level_fraction: float = 0.125  # share of the environments that measure the average-cost level (average, double)
     seed: int = 0
 
     def validate(self) -> "DQNSettings":
@@ -140,7 +142,7 @@ class DQNSettings(LearnerSettings):
         self.grad_clip = checks.number("solver.grad_clip", self.grad_clip, 0.0, low_open=True)
         self.eps_alpha = checks.number("solver.eps_alpha", self.eps_alpha, 0.0)
         self.policy_average = checks.number("solver.policy_average", self.policy_average, 0.0, 1.0, low_open=True)
-        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
+        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob", "level_fraction"):
             setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
@@ -313,6 +315,12 @@ class MinimaxDQN:
                                                              ndim=2),
                                    batch_size=s.batch_size, generator=self.buffer_gen)
         self.tau = torch.zeros(s.n_envs, dtype=torch.int64, device=self.device)
+        # the last n_level environments play the behaviour pair unexplored and unrestarted: they
+        # measure the average-cost level (OnPolicyLevel), staggered over the holding times
+        self.n_level = int(s.n_envs * s.level_fraction) if self.eta == 1.0 else 0
+        self.explores = torch.arange(s.n_envs, device=self.device) < s.n_envs - self.n_level
+        self.level = OnPolicyLevel(self.n_level, self.device)
+        self.tau[~self.explores] = torch.randint(0, N, (self.n_level,), generator=self.gen, device=self.device)
         self.env_steps = 0
         self.grad_steps = 0
         self.rows = 0  # time rows written to the replay buffer
@@ -385,8 +393,10 @@ class MinimaxDQN:
 
     @property
     def value_estimate(self) -> float:
-        """``V(0)`` of the returned (averaged) ``Q``: ``J~`` (RVI), or ``(2 - eta) V(0)`` for the
-        discounted variant."""
+        """The measured average-cost level once it is trusted; before, ``V(0)`` of the returned
+        (averaged) ``Q``: ``J~`` (RVI), or ``(2 - eta) V(0)`` for the discounted variant."""
+        if self.level.ready:  # the measured level: the multi-step targets do not pin V(0) to it exactly
+            return float(self.level.level)
         v = float(self.tables()[0][0])
         return (2.0 - self.settings.eta) * v if self.settings.variant == "discounted" else v
 
@@ -404,7 +414,11 @@ class MinimaxDQN:
 
     # -- targets ---------------------------------------------------------------------------------
     def estimate_rho(self, data: TensorDict) -> float:
-        """One-step RVI level ``val_a E[c + eta V'(s') | 0, a] - V'(0)`` from transitions out of 0."""
+        """The level: the measured average cost of the behaviour pair once it is trusted
+        (:class:`OnPolicyLevel`), else the one-step RVI level ``val_a E[c + eta V'(s') | 0, a] -
+        V'(0)`` from the buffer's transitions out of 0."""
+        if self.level.ready:
+            return float(self.level.level)
         m, n = self.shape
         at0 = data["tau"] == 0
         cell = (data["a_c"] * n + data["a_a"])[at0]
@@ -480,11 +494,17 @@ class MinimaxDQN:
     def update(self) -> None:
         s = self.settings
         eps = self.epsilon() ** self.eps_power
+        if self.n_level:
+            eps = torch.where(self.explores, eps, 0.0)
         tau = self.tau
         a_c, a_a = sample_actions(self.x, tau, eps, self.gen), sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         mu = self.behaviour_prob(tau, a_c, a_a, eps)
         self.tau, restart = exploring_restarts(tau_next, s.reset_prob, self.N, self.gen)
+        if self.n_level:
+            self.level.observe(cost[~self.explores], tau_next[~self.explores])
+            self.tau = torch.where(self.explores, self.tau, tau_next)
+            restart = restart & self.explores
         step = TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next, "mu": mu,
                            "cont": (~restart).double(), "target": self.one_step_targets(cost, tau_next)},
                           batch_size=tau.shape)
@@ -516,6 +536,7 @@ class MinimaxDQN:
             "grad_steps": self.grad_steps,
             "target_updates": self.target_updates,
             "rho": self.rho,
+            "level": self.level.state_dict(),
             "rng": self.gen.get_state(),
             "env_rng": self.sampler.rng_state(),
             "buffer": self.buffer.state_dict(),
@@ -544,6 +565,7 @@ class MinimaxDQN:
         self.tau = state["tau"].to(self.device)
         self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
         self.target_updates, self.rho = int(state["target_updates"]), float(state["rho"])
+        self.level.load_state_dict(state["level"])
         self.gen.set_state(state["rng"])
         self.sampler.set_rng_state(state["env_rng"])
         if "buffer" in state:

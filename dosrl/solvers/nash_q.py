@@ -34,6 +34,7 @@ import torch
 from .. import checks, matrix_game
 from .learning import (
     LearnerSettings,
+    OnPolicyLevel,
     averaged_update,
     check_table_memory,
     exploring_restarts,
@@ -66,6 +67,7 @@ class NashQSettings(LearnerSettings):
     eps_end: float = 0.01  # ... decaying linearly to this ...
     eps_decay_steps: int = 200_000_000  # ... over this many env steps (GLIE)
     reset_prob: float = 0.1  # per-step chance to restart an environment at a uniformly drawn state
+    level_fraction: float = 0.125  # share of the batch that measures the average-cost level (average only)
     seed: int = 0
 
     def validate(self) -> "NashQSettings":
@@ -76,7 +78,7 @@ class NashQSettings(LearnerSettings):
             setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
         self.seed = checks.integer("solver.seed", self.seed, 0)
         self.omega = checks.number("solver.omega", self.omega, 0.5, 1.0, low_open=True)
-        for name in ("eps_start", "eps_end", "reset_prob"):
+        for name in ("eps_start", "eps_end", "reset_prob", "level_fraction"):
             setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
         return self
 
@@ -96,6 +98,12 @@ class NashQ:
         self.counts = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.tau = torch.zeros(settings.batch, dtype=torch.int64, device=self.device)
         self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
+        # the last n_level environments play the learned pair as it stands and measure its level
+        B = settings.batch
+        self.n_level = int(B * settings.level_fraction) if settings.objective == "average" else 0
+        self.explores = torch.arange(B, device=self.device) < B - self.n_level
+        self.level = OnPolicyLevel(self.n_level, self.device)
+        self.tau[~self.explores] = torch.randint(0, N, (self.n_level,), generator=self.gen, device=self.device)
         self.env_steps = 0
         self.iteration = 0
         self.refresh()
@@ -128,6 +136,8 @@ class NashQ:
     @property
     def value_estimate(self) -> float:
         """The learner's own estimate of the per-step value (``J~``, or ``(1 - eta) V_eta(0)``)."""
+        if self.level.ready:
+            return float(self.level.level)
         if self.settings.objective == "discounted":
             return float((2.0 - self.settings.eta) * self.V[0])
         return float(self.V[0])
@@ -141,19 +151,32 @@ class NashQ:
         s = self.settings
         N, m, n = self.shape
         eps = self.epsilon()
+        if self.n_level:
+            eps = torch.where(self.explores, eps, 0.0)
         tau = self.tau
         tau_next, cost, a_c, a_a = play_step(self.sampler, self.x, self.y, tau, eps, self.gen)
-        if s.objective == "average":
+        if self.n_level:
+            self.level.observe(cost[~self.explores], tau_next[~self.explores])
+        if self.level.ready:  # the measured level in place of V(0) (average objective)
+            target = cost + self.V[tau_next] - self.level.level
+        elif s.objective == "average":
             target = cost + self.V[tau_next] - self.V[0]
         elif s.objective == "discounted":
             target = cost + s.eta * self.V[tau_next] - self.V[0]
         else:
             target = (1.0 - s.eta) * cost + s.eta * self.V[tau_next]
         self.Q = averaged_update(self.Q, self.counts, (tau * m + a_c) * n + a_a, target, s.omega)
-        self.tau, _ = exploring_restarts(tau_next, s.reset_prob, N, self.gen)
+        restarted, _ = exploring_restarts(tau_next, s.reset_prob, N, self.gen)
+        self.tau = torch.where(self.explores, restarted, tau_next) if self.n_level else restarted
         self.env_steps += tau.shape[0]
         self.iteration += 1
         self.refresh(torch.unique(tau))
+        if self.level.ready:
+            # values are relative: shift them so that V(0) is the level (a constant shift of Q keeps
+            # every stage equilibrium), which keeps them from drifting with the level's error
+            shift = float(self.V[0]) - self.level.level
+            self.Q -= shift
+            self.V -= shift
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -161,6 +184,7 @@ class NashQ:
             "Q": self.Q.cpu().clone(),
             "counts": self.counts.cpu().clone(),
             "iteration": self.iteration,
+            "level": self.level.state_dict(),
             **tabular_state(self),
         }
 
@@ -169,6 +193,7 @@ class NashQ:
         self.Q = state["Q"].to(self.device, torch.float64)
         self.counts = state["counts"].to(self.device, torch.float64)
         self.iteration = int(state["iteration"])
+        self.level.load_state_dict(state["level"])
         self.refresh()
 
 

@@ -1,0 +1,190 @@
+"""Both learners on the large-N family, judged by the exact solver (issue 11).
+
+For each game of a seeded draw (``benchmarks/large_n_family.py``): ``N``, the exact controller
+threshold, and the NashConv of the pair each learner returns, as a fraction of the exact value
+``J~``, at 1/4, 1/2 and all of the wall-clock budget (150, 300 and 600 s by default). The
+learners run with their default settings (``conf/solver/<name>.yaml``) under
+``solver.time_limit = budget``, as ``python -m dosrl <game overrides> solver=<name>
+solver.time_limit=600`` runs them; evaluation time is not counted as training. Also a PNG of
+NashConv against training time for every game (log scale).
+
+    python benchmarks/bench_large_n.py                                # held-out draw, 600 s (~2.7 h)
+    python benchmarks/bench_large_n.py --budget 120 --games 0,3       # a shorter look
+    python benchmarks/bench_large_n.py --seed 0 --learners nash_q     # the development draw
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
+
+from dosrl.config import conf_dir  # noqa: E402
+from dosrl.envs import SchedulingGameEnv  # noqa: E402
+from dosrl.evaluate import nash_conv  # noqa: E402
+from dosrl.solvers.minimax_dqn import DQNSettings, MinimaxDQN  # noqa: E402
+from dosrl.solvers.nash_q import NashQ, NashQSettings  # noqa: E402
+
+LEARNERS = {"nash_q": (NashQ, NashQSettings), "minimax_dqn": (MinimaxDQN, DQNSettings)}
+TARGET = 0.02
+
+
+def default_settings(name: str, seed: int, changes: dict | None = None):
+    """The learner's settings as ``conf/solver/<name>.yaml`` gives them (nulls: the learner's own
+    defaults), with the step budget left to the time limit, and ``changes`` (an ablation) on top."""
+    cfg = yaml.safe_load((conf_dir() / "solver" / f"{name}.yaml").read_text())
+    cfg = {k: v for k, v in cfg.items() if v is not None}
+    cfg["steps"], cfg["seed"] = 10**15, seed
+    cfg.update(changes or {})
+    return LEARNERS[name][1].from_config(cfg)
+
+
+def run(name: str, game, budget: float, points: int, seed: int, changes: dict | None = None) -> dict:
+    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times."""
+    cls, _ = LEARNERS[name]
+    learner = cls(SchedulingGameEnv(game, seed=seed + 1), default_settings(name, seed, changes))
+    value = float(game_value(game))
+    times, rel = [], []
+    trained = 0.0
+    for k in range(1, points + 1):
+        t0 = time.perf_counter()
+        while trained + time.perf_counter() - t0 < budget * k / points:
+            learner.update()
+        trained += time.perf_counter() - t0
+        x, y = learner.policy()
+        times.append(trained)
+        rel.append(nash_conv(game, x, y)["nash_conv"] / value)
+    return {"times": times, "nash_conv": rel, "env_steps": learner.env_steps}
+
+
+_values = {}
+
+
+def game_value(game) -> float:
+    return _values[id(game)]
+
+
+def at(result: dict, t: float) -> float:
+    """NashConv at the first evaluation at or after ``t`` seconds of training."""
+    i = int(np.searchsorted(np.asarray(result["times"]), t - 1e-6))
+    return result["nash_conv"][min(i, len(result["times"]) - 1)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
+    ap.add_argument("--count", type=int, default=8)
+    ap.add_argument("--games", default=None, help="comma-separated indices of the draw to run (default: all)")
+    ap.add_argument("--learners", default="minimax_dqn,nash_q")
+    ap.add_argument("--budget", type=float, default=600.0, help="seconds of training per learner and game")
+    ap.add_argument("--points", type=int, default=12, help="evaluations per run (the marks 1/4, 1/2, 1 among them)")
+    ap.add_argument("--learner-seed", type=int, default=0)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="change a learner setting (an ablation; applies to every learner that has the key)")
+    ap.add_argument("--paper", action="store_true",
+                    help="also the small-N check: the paper game, N = 50, lam_a in 0.35, 0.6, 0.9, each learner with "
+                         "its default budget (Nash-Q 3e8 steps, minimax-DQN 160 s), target NashConv <= 1%%")
+    ap.add_argument("--out", default="benchmarks/large_n", help="writes OUT.json and OUT.png")
+    args = ap.parse_args()
+    changes = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    torch.set_num_threads(2)
+    family = draw_family(args.seed, args.count)
+    chosen = range(len(family)) if args.games is None else [int(i) for i in args.games.split(",")]
+    learners = args.learners.split(",")
+    marks = (args.budget / 4, args.budget / 2, args.budget)
+    rows = []
+    print(f"settings changed: {changes}" if changes else "default settings")
+    print(f"family seed {args.seed}; NashConv / J~ at {', '.join(f'{m:.0f}' for m in marks)} s of training; "
+          f"target {TARGET:.0%}")
+    for i in chosen:
+        g = family[i]
+        _values[id(g.game)] = g.solution.value
+        print(g.describe(), flush=True)
+        row = {"index": i, "N": g.N, "threshold": g.threshold, "value": g.solution.value, "params": g.params,
+               "rho": g.rho, "n_x": len(g.system["A"])}
+        for name in learners:
+            own = {f.name for f in dataclasses.fields(LEARNERS[name][1])}
+            res = run(name, g.game, args.budget, args.points, args.learner_seed,
+                      {k: v for k, v in changes.items() if k in own})
+            row[name] = res
+            trail = ", ".join(f"{100 * at(res, m):.2f}%" for m in marks)
+            print(f"    {name:12s} {trail}  ({res['env_steps']:.3g} env steps)"
+                  f"{'' if res['nash_conv'][-1] <= TARGET else '  <- missed'}", flush=True)
+        rows.append(row)
+        # after every game, so that a run cut short keeps what it measured
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps({"seed": args.seed, "budget": args.budget, "changes": changes,
+                                                        "rows": rows}, indent=1))
+    print("\n| game | n_x | N | threshold | " + " | ".join(f"{n} at {', '.join(f'{m:.0f}' for m in marks)} s"
+                                                        for n in learners) + " |")
+    print("|---|---|---|---|" + "---|" * len(learners))
+    for r in rows:
+        cells = [", ".join(f"{100 * at(r[n], m):.2f}%" for m in marks) for n in learners]
+        print(f"| {r['index']} | {r['n_x']} | {r['N']} | {r['threshold']} | " + " | ".join(cells) + " |")
+    for n in learners:
+        missed = [r["index"] for r in rows if r[n]["nash_conv"][-1] > TARGET]
+        print(f"{n}: {len(rows) - len(missed)} of {len(rows)} games at <= {TARGET:.0%} after {args.budget:.0f} s"
+              + (f"; missed on games {missed}" if missed else ""))
+    plot(rows, learners, out.with_suffix(".png"), args.seed)
+    if args.paper:
+        paper_check(learners, args.learner_seed)
+
+
+def paper_check(learners, seed: int) -> None:
+    """The small-N results the large-N defaults must keep: NashConv <= 1% on the paper game."""
+    from dosrl.config import build_model
+    from dosrl.solvers.exact import solve
+
+    print("\nsmall N: the paper game, N = 50, default settings and budgets; NashConv / J~ (target 1%)")
+    for lam_a in (0.35, 0.6, 0.9):
+        game = build_model([f"game.lam_a={lam_a}"], warn=False)[1]
+        value = solve(game).value
+        for name in learners:
+            settings = default_settings(name, seed)
+            budget_steps = LEARNERS[name][1]().steps  # the learner's own default budget
+            limit = yaml.safe_load((conf_dir() / "solver" / f"{name}.yaml").read_text()).get("time_limit")
+            learner = LEARNERS[name][0](SchedulingGameEnv(game, seed=seed + 1), settings)
+            t0 = time.perf_counter()
+            while learner.env_steps < budget_steps and (limit is None or time.perf_counter() - t0 < limit):
+                learner.update()
+            dt = time.perf_counter() - t0
+            rel = nash_conv(game, *learner.policy())["nash_conv"] / value
+            print(f"    lam_a = {lam_a:4.2f}  {name:12s} {100 * rel:6.3f}%  ({learner.env_steps:.3g} env steps, "
+                  f"{dt:.0f} s){'' if rel <= 0.01 else '  <- missed'}", flush=True)
+
+
+def plot(rows, learners, path: Path, seed: int) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(learners), figsize=(5.5 * len(learners), 4), sharey=True, squeeze=False)
+    for ax, n in zip(axes[0], learners):
+        for r in rows:
+            ax.plot(r[n]["times"], np.maximum(r[n]["nash_conv"], 1e-6), marker="o", ms=3,
+                    label=f"game {r['index']} (N = {r['N']})")
+        ax.axhline(TARGET, color="k", ls="--", lw=1)
+        ax.set_yscale("log")
+        ax.set_xlabel("training time (s)")
+        ax.set_title(n)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("NashConv / J~")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(f"large-N family, seed {seed}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path} and {path.with_suffix('.json')}")
+
+
+if __name__ == "__main__":
+    main()
