@@ -189,6 +189,7 @@ def test_checkpoint_round_trip_and_resume(easy_game):
     (dict(variant="triple"), "solver.variant"), (dict(n_envs=0), "solver.n_envs"),
     (dict(regression="lasso"), "solver.regression"), (dict(trace_lambda=1.5), "solver.trace_lambda"),
     (dict(policy_average=0.0), "solver.policy_average"), (dict(eps_alpha=-1.0), "solver.eps_alpha"),
+    (dict(level_fraction=1.0), "solver.level_fraction"),
     (dict(n_envs=4096, buffer_size=4096, batch_size=1024), "solver.buffer_size"),
 ])
 def test_bad_settings_are_refused(kw, field):

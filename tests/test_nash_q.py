@@ -98,7 +98,8 @@ def test_resume_equals_uninterrupted_run(small_game):
 
 
 def test_bad_settings_are_refused():
-    for kw in (dict(omega=0.4), dict(batch=0), dict(objective="median"), dict(eps_start=1.5), dict(steps=-1)):
+    for kw in (dict(omega=0.4), dict(batch=0), dict(objective="median"), dict(eps_start=1.5), dict(steps=-1),
+               dict(level_fraction=1.0), dict(level_fraction=-0.1)):
         with pytest.raises(ConfigError, match="solver\\."):
             NashQSettings(**kw).validate()
 

@@ -142,8 +142,10 @@ class DQNSettings(LearnerSettings):
         self.grad_clip = checks.number("solver.grad_clip", self.grad_clip, 0.0, low_open=True)
         self.eps_alpha = checks.number("solver.eps_alpha", self.eps_alpha, 0.0)
         self.policy_average = checks.number("solver.policy_average", self.policy_average, 0.0, 1.0, low_open=True)
-        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob", "level_fraction"):
+        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
             setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
+        # at least one environment must explore and restart: 1 would leave none
+        self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0, high_open=True)
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
         if self.buffer_size < 2 * self.n_envs:

@@ -78,8 +78,10 @@ class NashQSettings(LearnerSettings):
             setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
         self.seed = checks.integer("solver.seed", self.seed, 0)
         self.omega = checks.number("solver.omega", self.omega, 0.5, 1.0, low_open=True)
-        for name in ("eps_start", "eps_end", "reset_prob", "level_fraction"):
+        for name in ("eps_start", "eps_end", "reset_prob"):
             setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
+        # at least one environment must explore and restart: 1 would leave none
+        self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0, high_open=True)
         return self
 
 
