@@ -24,7 +24,7 @@ buckets: 48             # log-spaced holding-time buckets of the target normalis
 warmup_steps: 100000
 grad_clip: 10.0
 policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage equilibria are the policy
-level_fraction: 0.125   # share of the environments that play the pair unexplored and unrestarted, measuring the average-cost level
+level_fraction: 0.0     # opt-in (0: off; 0.125 in the large-N benchmark): share of the environments that play the pair unexplored and unrestarted, measuring the average-cost level
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000

@@ -9,7 +9,7 @@ eps_start: 0.2            # uniform exploration, decaying linearly (GLIE) ...
 eps_end: 0.01
 eps_decay_steps: 200000000
 reset_prob: 0.1           # exploring restarts: reach the rarely visited deep holding times
-level_fraction: 0.125     # share of the batch that plays the learned pair unexplored, measuring the average-cost level (objective=average)
+level_fraction: 0.0       # opt-in (0: off; 0.125 in the large-N benchmark): share of the batch that plays the learned pair unexplored, measuring the average-cost level (objective=average)
 seed: 0
 eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
 checkpoint_every: 100000000

@@ -124,7 +124,7 @@ class DQNSettings(LearnerSettings):
     warmup_steps: int = 100_000
     grad_clip: float = 10.0
     policy_average: float = 0.1  # Polyak rate, per target update, of the Q whose equilibria are the policy
-    level_fraction: float = 0.125  # share of the environments that measure the average-cost level (average, double)
+    level_fraction: float = 0.0  # share of the environments that measure the average-cost level (average, double); 0: off
     seed: int = 0
 
     def validate(self) -> "DQNSettings":

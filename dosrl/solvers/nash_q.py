@@ -67,7 +67,7 @@ class NashQSettings(LearnerSettings):
     eps_end: float = 0.01  # ... decaying linearly to this ...
     eps_decay_steps: int = 200_000_000  # ... over this many env steps (GLIE)
     reset_prob: float = 0.1  # per-step chance to restart an environment at a uniformly drawn state
-    level_fraction: float = 0.125  # share of the batch that measures the average-cost level (average only)
+    level_fraction: float = 0.0  # share of the batch that measures the average-cost level (average only); 0: off
     seed: int = 0
 
     def validate(self) -> "NashQSettings":
