@@ -173,6 +173,34 @@ class OnPolicyLevel:
         self.iterations = 0
         self.horizon = self.min_horizon
 
+    @classmethod
+    def in_batch(cls, tau: torch.Tensor, fraction: float, n_states: int, gen: torch.Generator) -> "OnPolicyLevel":
+        """The level measured by the last ``int(fraction * batch)`` environments of ``tau``
+        (whose holding times are staggered over ``0..n_states-1`` in place); ``explores`` marks
+        the others, which explore and restart as before."""
+        B = tau.shape[0]
+        level = cls(int(B * fraction), tau.device)
+        level.explores = torch.arange(B, device=tau.device) < B - level.n_envs
+        tau[~level.explores] = torch.randint(0, n_states, (level.n_envs,), generator=gen, device=tau.device)
+        return level
+
+    @property
+    def n_envs(self) -> int:
+        return self.cycle_cost.shape[0]
+
+    def exploration(self, eps):
+        """The batch's exploration rates with the level environments' set to 0."""
+        return torch.where(self.explores, eps, 0.0) if self.n_envs else eps
+
+    def advance(self, cost: torch.Tensor, tau_next: torch.Tensor, restarted: torch.Tensor,
+                restart: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observe the level environments' step, and undo their exploring restarts: the batch's
+        next holding times and restart flags."""
+        if not self.n_envs:
+            return restarted, restart
+        self.observe(cost[~self.explores], tau_next[~self.explores])
+        return torch.where(self.explores, restarted, tau_next), restart & self.explores
+
     @property
     def return_time(self) -> float:
         """Observed mean length of a cycle, from arrival to arrival at holding time 0."""

@@ -317,12 +317,9 @@ class MinimaxDQN:
                                                              ndim=2),
                                    batch_size=s.batch_size, generator=self.buffer_gen)
         self.tau = torch.zeros(s.n_envs, dtype=torch.int64, device=self.device)
-        # the last n_level environments play the behaviour pair unexplored and unrestarted: they
-        # measure the average-cost level (OnPolicyLevel), staggered over the holding times
-        self.n_level = int(s.n_envs * s.level_fraction) if self.eta == 1.0 else 0
-        self.explores = torch.arange(s.n_envs, device=self.device) < s.n_envs - self.n_level
-        self.level = OnPolicyLevel(self.n_level, self.device)
-        self.tau[~self.explores] = torch.randint(0, N, (self.n_level,), generator=self.gen, device=self.device)
+        # the last environments play the behaviour pair unexplored and unrestarted: they measure
+        # the average-cost level (OnPolicyLevel), staggered over the holding times
+        self.level = OnPolicyLevel.in_batch(self.tau, s.level_fraction if self.eta == 1.0 else 0.0, N, self.gen)
         self.env_steps = 0
         self.grad_steps = 0
         self.rows = 0  # time rows written to the replay buffer
@@ -495,18 +492,13 @@ class MinimaxDQN:
     # -- one step: every environment steps once, then gradient steps -----------------------------
     def update(self) -> None:
         s = self.settings
-        eps = self.epsilon() ** self.eps_power
-        if self.n_level:
-            eps = torch.where(self.explores, eps, 0.0)
+        eps = self.level.exploration(self.epsilon() ** self.eps_power)
         tau = self.tau
         a_c, a_a = sample_actions(self.x, tau, eps, self.gen), sample_actions(self.y, tau, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         mu = self.behaviour_prob(tau, a_c, a_a, eps)
-        self.tau, restart = exploring_restarts(tau_next, s.reset_prob, self.N, self.gen)
-        if self.n_level:
-            self.level.observe(cost[~self.explores], tau_next[~self.explores])
-            self.tau = torch.where(self.explores, self.tau, tau_next)
-            restart = restart & self.explores
+        restarted, restart = exploring_restarts(tau_next, s.reset_prob, self.N, self.gen)
+        self.tau, restart = self.level.advance(cost, tau_next, restarted, restart)
         step = TensorDict({"tau": tau, "a_c": a_c, "a_a": a_a, "cost": cost, "tau_next": tau_next, "mu": mu,
                            "cont": (~restart).double(), "target": self.one_step_targets(cost, tau_next)},
                           batch_size=tau.shape)

@@ -100,12 +100,9 @@ class NashQ:
         self.counts = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.tau = torch.zeros(settings.batch, dtype=torch.int64, device=self.device)
         self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
-        # the last n_level environments play the learned pair as it stands and measure its level
-        B = settings.batch
-        self.n_level = int(B * settings.level_fraction) if settings.objective == "average" else 0
-        self.explores = torch.arange(B, device=self.device) < B - self.n_level
-        self.level = OnPolicyLevel(self.n_level, self.device)
-        self.tau[~self.explores] = torch.randint(0, N, (self.n_level,), generator=self.gen, device=self.device)
+        # the last environments play the learned pair as it stands and measure its level
+        fraction = settings.level_fraction if settings.objective == "average" else 0.0
+        self.level = OnPolicyLevel.in_batch(self.tau, fraction, N, self.gen)
         self.env_steps = 0
         self.iteration = 0
         self.refresh()
@@ -152,13 +149,11 @@ class NashQ:
     def update(self) -> None:
         s = self.settings
         N, m, n = self.shape
-        eps = self.epsilon()
-        if self.n_level:
-            eps = torch.where(self.explores, eps, 0.0)
+        eps = self.level.exploration(self.epsilon())
         tau = self.tau
         tau_next, cost, a_c, a_a = play_step(self.sampler, self.x, self.y, tau, eps, self.gen)
-        if self.n_level:
-            self.level.observe(cost[~self.explores], tau_next[~self.explores])
+        restarted, restart = exploring_restarts(tau_next, s.reset_prob, N, self.gen)
+        self.tau, _ = self.level.advance(cost, tau_next, restarted, restart)
         if self.level.ready:  # the measured level in place of V(0) (average objective)
             target = cost + self.V[tau_next] - self.level.level
         elif s.objective == "average":
@@ -168,8 +163,6 @@ class NashQ:
         else:
             target = (1.0 - s.eta) * cost + s.eta * self.V[tau_next]
         self.Q = averaged_update(self.Q, self.counts, (tau * m + a_c) * n + a_a, target, s.omega)
-        restarted, _ = exploring_restarts(tau_next, s.reset_prob, N, self.gen)
-        self.tau = torch.where(self.explores, restarted, tau_next) if self.n_level else restarted
         self.env_steps += tau.shape[0]
         self.iteration += 1
         self.refresh(torch.unique(tau))
