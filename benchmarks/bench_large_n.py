@@ -49,11 +49,10 @@ def default_settings(name: str, seed: int, changes: dict | None = None):
     return LEARNERS[name][1].from_config(cfg)
 
 
-def run(name: str, game, budget: float, points: int, seed: int, changes: dict | None = None) -> dict:
+def run(name: str, game, value: float, budget: float, points: int, seed: int, changes: dict | None = None) -> dict:
     """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times."""
     cls, _ = LEARNERS[name]
     learner = cls(SchedulingGameEnv(game, seed=seed + 1), default_settings(name, seed, changes))
-    value = float(game_value(game))
     times, rel = [], []
     trained = 0.0
     for k in range(1, points + 1):
@@ -65,13 +64,6 @@ def run(name: str, game, budget: float, points: int, seed: int, changes: dict | 
         times.append(trained)
         rel.append(nash_conv(game, x, y)["nash_conv"] / value)
     return {"times": times, "nash_conv": rel, "env_steps": learner.env_steps}
-
-
-_values = {}
-
-
-def game_value(game) -> float:
-    return _values[id(game)]
 
 
 def at(result: dict, t: float) -> float:
@@ -108,13 +100,12 @@ def main() -> None:
           f"target {TARGET:.0%}")
     for i in chosen:
         g = family[i]
-        _values[id(g.game)] = g.solution.value
         print(g.describe(), flush=True)
         row = {"index": i, "N": g.N, "threshold": g.threshold, "value": g.solution.value, "params": g.params,
                "rho": g.rho, "n_x": len(g.system["A"])}
         for name in learners:
             own = {f.name for f in dataclasses.fields(LEARNERS[name][1])}
-            res = run(name, g.game, args.budget, args.points, args.learner_seed,
+            res = run(name, g.game, g.solution.value, args.budget, args.points, args.learner_seed,
                       {k: v for k, v in changes.items() if k in own})
             row[name] = res
             trail = ", ".join(f"{100 * at(res, m):.2f}%" for m in marks)
