@@ -60,8 +60,19 @@ def relative_nash_conv(game, value: float, Q: np.ndarray) -> float:
     return nash_conv(game, x.numpy(), y.numpy())["nash_conv"] / value
 
 
+def smallest(ok, lo: float, hi: float) -> float | None:
+    """The smallest ``x`` in ``[lo, hi]`` with ``ok(x)``, to ``2^-30`` of the range, for ``ok``
+    false below a point and true above it; None when ``ok(hi)`` is false."""
+    if not ok(hi):
+        return None
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
+
+
 def samples_required(game, h: np.ndarray, value: float, seed: int = 0) -> float:
-    """The smallest ``n`` (per cell) whose median oracle NashConv is <= 2% (log bisection)."""
+    """The smallest ``n`` (per cell) whose median oracle NashConv is <= 2% (bisection in log n)."""
     Q = game.shapley(h, 1.0)
     sd = np.sqrt(target_variance(game, h))
     noise = np.random.default_rng(seed).standard_normal((DRAWS, *Q.shape))  # the same draws for every n
@@ -70,29 +81,23 @@ def samples_required(game, h: np.ndarray, value: float, seed: int = 0) -> float:
         scale = sd / np.sqrt(10.0**log_n)
         return np.median([relative_nash_conv(game, value, Q + scale * z) for z in noise]) <= TARGET
 
-    lo, hi = 0.0, 14.0
-    if not ok(hi):
-        return float("inf")
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
-    return 10.0**hi
+    log_n = smallest(ok, 0.0, 14.0)
+    return float("inf") if log_n is None else 10.0**log_n
 
 
 def level_tolerance(game, h: np.ndarray, value: float) -> float:
-    """The largest relative level error whose tilt of ``h`` keeps NashConv <= 2% (both signs)."""
+    """The largest relative level error whose tilt of ``h`` keeps NashConv <= 2% (both signs),
+    bisected in ``-log10 eps`` over ``[0, 8]``; 0 when even ``1e-8`` is too much."""
     ramp = value * np.arange(game.state_cost.shape[0], dtype=np.float64)
 
-    def ok(eps: float) -> bool:
+    def ok(minus_log_eps: float) -> bool:
+        eps = 10.0**-minus_log_eps
         return all(relative_nash_conv(game, value, game.shapley(h + s * eps * ramp, 1.0)) <= TARGET for s in (-1, 1))
 
-    lo, hi = -8.0, 0.0  # log10 eps
-    if ok(10.0**hi):
+    if ok(0.0):
         return 1.0
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if ok(10.0**mid) else (lo, mid)
-    return 10.0**lo
+    x = smallest(ok, 0.0, 8.0)
+    return 0.0 if x is None else 10.0**-x
 
 
 def main() -> None:
@@ -115,7 +120,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|" + "---|" * len(learners))
     for g in draw_family(args.seed, args.count):
         G, h, J = g.game, g.solution.relative_values, g.solution.value
-        cells = G.stage_cost().size
+        cells = G.state_cost.size * G.success.size  # (state, controller action, attacker action)
         c_s = float(np.ptp(G.cost_controller))
         n_req = samples_required(G, h, J)
         have = "".join(f" {runs[g.index][n] / cells:.2g} |" if n in runs.get(g.index, {}) else " - |" for n in learners)
