@@ -131,3 +131,18 @@ def test_nash_q_level_comes_from_the_observed_transitions_alone():
         assert learner.level.return_time == pytest.approx(L, rel=1e-3)
         assert learner.level.level == pytest.approx(cost.mean(), rel=1e-3)
         assert learner.value_estimate == pytest.approx(learner.level.level)
+
+
+def test_variance_reduced_nash_q_takes_its_epochs_and_level_from_the_observed_cycle():
+    """The default Nash-Q for the average cost, on the same bare sampler: its level is the cycle's
+    average cost (to rounding: the walk is deterministic), its learned return time the cycle's
+    length, and each epoch lasts three return times, whatever the state count."""
+    for L, n_states in ((40, 400), (150, 400), (150, 150)):
+        cost = 5.0 + np.sqrt(np.arange(float(L)))
+        learner = NashQ(CycleEnv(CycleSampler(L, cost, n_states)), NashQSettings(steps=10**12))
+        assert type(learner).__name__ == "VarianceReducedNashQ"
+        while learner.epoch < 5:
+            learner.update()
+        assert learner.return_time() == pytest.approx(L, rel=1e-9)
+        assert learner.sweeps == max(100, 3 * L)
+        assert learner.value_estimate == pytest.approx(cost.mean(), rel=1e-9)

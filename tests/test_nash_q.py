@@ -84,10 +84,11 @@ def test_learner_is_built_from_the_environment_alone(small_game):
     assert all(not isinstance(v, torch.Tensor) for v in public.values())
 
 
-def test_resume_equals_uninterrupted_run(small_game):
-    full = NashQSettings(**{**SMALL.__dict__, "steps": 600_000})
+@pytest.mark.parametrize("algorithm", ["variance_reduced", "online"])
+def test_resume_equals_uninterrupted_run(small_game, algorithm):
+    full = NashQSettings(**{**SMALL.__dict__, "steps": 600_000, "algorithm": algorithm})
     a = train(SchedulingGameEnv(small_game, seed=1), full)
-    half = NashQSettings(**{**SMALL.__dict__, "steps": 300_000})
+    half = NashQSettings(**{**SMALL.__dict__, "steps": 300_000, "algorithm": algorithm})
     b = train(SchedulingGameEnv(small_game, seed=1), half)
     state = b.state_dict()
     c = NashQ(SchedulingGameEnv(small_game, seed=99), full)  # a different env seed: restored from state
@@ -95,11 +96,18 @@ def test_resume_equals_uninterrupted_run(small_game):
     while c.env_steps < full.steps:
         c.update()
     assert torch.equal(a.Q, c.Q) and torch.equal(a.counts, c.counts)
+    assert type(a) is type(c) and type(a).__name__ == {"online": "OnlineNashQ"}.get(algorithm, "VarianceReducedNashQ")
+    other = NashQ(SchedulingGameEnv(small_game, seed=1),
+                  NashQSettings(**{**full.__dict__, "algorithm": "online" if algorithm != "online" else "variance_reduced"}))
+    with pytest.raises(ValueError, match="solver.algorithm"):
+        other.load_state_dict(state)  # a state of the other algorithm
 
 
 def test_bad_settings_are_refused():
     for kw in (dict(omega=0.4), dict(batch=0), dict(objective="median"), dict(eps_start=1.5), dict(steps=-1),
-               dict(level_fraction=1.0), dict(level_fraction=-0.1)):
+               dict(level_fraction=1.0), dict(level_fraction=-0.1), dict(algorithm="vr"),
+               dict(algorithm="variance_reduced", objective="discounted"),
+               dict(algorithm="variance_reduced", level_fraction=0.1)):
         with pytest.raises(ConfigError, match="solver\\."):
             NashQSettings(**kw).validate()
 
@@ -117,8 +125,10 @@ def test_q_learning_attacker_reaches_best_response(small_game):
 
 
 def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
-    proc = run_dosrl(tmp_path, "solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.steps=2000000",
-                     "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.eval_every=500000")
+    # the online algorithm: its updates are whole batches, so evaluations fall on multiples of eval_every
+    proc = run_dosrl(tmp_path, "solver=nash_q", "solver.algorithm=online", "game.N=12", "game.lam_a=0.5",
+                     "solver.steps=2000000", "solver.batch=20000", "solver.eps_decay_steps=1500000",
+                     "solver.eval_every=500000")
     assert proc.returncode == 0, proc.stderr
     # without a terminal the bar is printed once per update (4 evaluations, the start and the close)
     bars = [line for line in proc.stderr.replace("\r", "\n").splitlines() if line.startswith("nash_q:")]
@@ -133,8 +143,8 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     assert " ms" not in proc.stdout.split("train time")[1].splitlines()[0]  # seconds, not 30868.51 ms
     assert len(summary["history"]) == 4 and summary["history"][0]["env_steps"] == 500_000
     # resume from the checkpoint with a larger budget; a checkpoint of another game is refused
-    proc = run_dosrl(tmp_path, "solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.steps=2500000",
-                     "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.progress=false",
+    proc = run_dosrl(tmp_path, "solver=nash_q", "solver.algorithm=online", "game.N=12", "game.lam_a=0.5",
+                     "solver.steps=2500000", "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.progress=false",
                      f"solver.resume={summary['checkpoint']}", run="run2")
     assert proc.returncode == 0, proc.stderr
     assert json.loads((tmp_path / "run2" / "summary.json").read_text())["env_steps"] == 2_500_000
@@ -157,7 +167,9 @@ def test_cli_resume_equals_the_uninterrupted_run(tmp_path):
     assert set(full) == set(resumed)
     for key in sorted(set(full) - RUN_SPECIFIC):
         assert resumed[key] == full[key], key
-    assert len(full["history"]) == 4 and full["history"][0]["env_steps"] == 500_000  # every point, the first too
+    # every point, the first too (the default algorithm, variance_reduced, samples in chunks: the first
+    # evaluation follows the first update at or past 500,000 steps)
+    assert len(full["history"]) == 4 and 500_000 <= full["history"][0]["env_steps"] < 800_000
 
 
 def test_cli_resume_refusals(tmp_path):

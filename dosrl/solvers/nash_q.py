@@ -2,11 +2,20 @@
 
 Both players learn one joint ``Q(s, nu, a)`` from sampled transitions of
 :class:`~dosrl.envs.SchedulingGameEnv` alone (through its model-free
-:class:`~dosrl.envs.TransitionSampler`: no ``lam``, ``lam_a`` or transition tensors). At every
-iteration each of ``batch`` parallel environments plays the stage-game equilibrium of the
-current ``Q`` (eq. policy, solved exactly by :mod:`dosrl.matrix_game`), epsilon-mixed with
-uniform exploration; the targets of the whole batch are averaged per ``(s, nu, a)`` with
-``index_add`` and applied with step sizes ``1 / n^omega`` from the visit counts ``n``.
+:class:`~dosrl.envs.TransitionSampler`: no ``lam``, ``lam_a`` or transition tensors), and play
+the stage-game equilibria of ``Q`` (eq. policy, solved exactly by :mod:`dosrl.matrix_game`).
+``solver.algorithm`` picks how ``Q`` is learned:
+
+* ``variance_reduced`` (what ``auto`` picks for the average objective on one plant) —
+  :class:`VarianceReducedNashQ`: synchronous sweeps over every cell, the average cost in
+  stochastic-shortest-path form with a Newton step on the level, and variance-reduced targets.
+  Its error is that of a plain mean of many samples per cell, which the deep games of issue 11
+  need (``benchmarks/large_n_bound.py``).
+* ``online`` (``auto`` for the discounted objectives and for networks) — :class:`OnlineNashQ`:
+  at every iteration each of ``batch`` parallel environments plays the stage-game equilibrium,
+  epsilon-mixed with uniform exploration; the targets of the whole batch are averaged per
+  ``(s, nu, a)`` with ``index_add`` and applied with step sizes ``1 / n^omega`` from the visit
+  counts ``n``. The objectives below are its targets.
 
 Objectives (``solver.objective``):
 
@@ -32,6 +41,7 @@ import numpy as np
 import torch
 
 from .. import checks, matrix_game
+from ..errors import ConfigError
 from .learning import (
     LearnerSettings,
     OnPolicyLevel,
@@ -46,9 +56,11 @@ from .learning import (
     tabular_state,
 )
 
-__all__ = ["NashQSettings", "NashQ", "QLearningAttacker", "OBJECTIVES"]
+__all__ = ["NashQSettings", "NashQ", "OnlineNashQ", "VarianceReducedNashQ", "QLearningAttacker", "OBJECTIVES",
+           "ALGORITHMS"]
 
 OBJECTIVES = ("average", "discounted", "discounted_plain")
+ALGORITHMS = ("auto", "variance_reduced", "online")
 # Q and the visit counts (float64), and the batched stage solver's working set at every state
 TABLE_BYTES_PER_CELL = 8 * 12
 
@@ -59,6 +71,7 @@ class NashQSettings(LearnerSettings):
     ``conf/solver/nash_q.yaml`` (a test keeps the two equal)."""
 
     objective: str = "average"  # average | discounted | discounted_plain
+    algorithm: str = "auto"  # auto | variance_reduced | online; the settings below to seed are online's
     eta: float = 1.0 - 1e-8  # discount for the discounted objectives
     steps: int = 300_000_000  # env-steps budget (all parallel environments together)
     batch: int = 100_000  # parallel environments
@@ -72,6 +85,10 @@ class NashQSettings(LearnerSettings):
 
     def validate(self) -> "NashQSettings":
         checks.choice("solver.objective", self.objective, OBJECTIVES)
+        checks.choice("solver.algorithm", self.algorithm, ALGORITHMS)
+        if self.algorithm == "variance_reduced" and self.objective != "average":
+            raise ConfigError(f"solver.algorithm = variance_reduced learns the average objective only, "
+                              f"not solver.objective = {self.objective!r}; use solver.algorithm = online")
         if self.objective != "average":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
         for name in ("steps", "batch", "eps_decay_steps"):
@@ -82,11 +99,44 @@ class NashQSettings(LearnerSettings):
             setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
         # at least one environment must explore and restart: 1 would leave none
         self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0, high_open=True)
+        if self.algorithm == "variance_reduced" and self.level_fraction > 0:
+            raise ConfigError(f"solver.level_fraction = {self.level_fraction} is a setting of solver.algorithm = online "
+                              "(variance_reduced finds its level by a Newton step); set it to 0")
         return self
+
+    def algorithm_for(self, state_shape: tuple) -> str:
+        """What ``auto`` means: ``variance_reduced`` for the average objective on one holding time
+        (its reference state 0 is recurrent: every success returns there), ``online`` for the
+        discounted objectives, the online level measurement and networks (whose all-zero state
+        need not be recurrent)."""
+        if self.algorithm != "auto":
+            return self.algorithm
+        if self.objective == "average" and self.level_fraction == 0 and len(state_shape) == 1:
+            return "variance_reduced"
+        return "online"
 
 
 class NashQ:
-    """The learner: built from the environment alone (model-free)."""
+    """The learner, built from the environment alone (model-free): ``NashQ(env, settings)`` is an
+    :class:`OnlineNashQ` or a :class:`VarianceReducedNashQ`, as ``settings.algorithm`` says."""
+
+    def __new__(cls, env, settings: NashQSettings, device="cpu"):
+        if cls is NashQ:
+            sampler = env.transition_sampler()
+            shape = tuple(getattr(sampler, "state_shape", (sampler.n_states,)))
+            cls = VarianceReducedNashQ if settings.validate().algorithm_for(shape) == "variance_reduced" else OnlineNashQ
+        return object.__new__(cls)
+
+    def policy(self) -> tuple[np.ndarray, np.ndarray]:
+        """The stage-game equilibria of the current ``Q`` (eq. policy) at every state."""
+        return self.x.cpu().numpy().copy(), self.y.cpu().numpy().copy()
+
+    def stage_values(self) -> np.ndarray:
+        return self.Q.view(self.shape).cpu().numpy().copy()
+
+
+class OnlineNashQ(NashQ):
+    """Nash-Q on the batch's own transitions, with exploration and exploring restarts."""
 
     def __init__(self, env, settings: NashQSettings, device="cpu"):
         self.settings = settings.validate()
@@ -117,13 +167,6 @@ class NashQ:
             return
         V, x, y = matrix_game.solve(self.Q.view(self.shape)[states])
         self.V[states], self.x[states], self.y[states] = V, x, y
-
-    def policy(self) -> tuple[np.ndarray, np.ndarray]:
-        """The stage-game equilibria of the current ``Q`` (eq. policy) at every state."""
-        return self.x.cpu().numpy().copy(), self.y.cpu().numpy().copy()
-
-    def stage_values(self) -> np.ndarray:
-        return self.Q.view(self.shape).cpu().numpy().copy()
 
     def diagnostics(self) -> dict:
         return {
@@ -184,12 +227,165 @@ class NashQ:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        if state.get("algorithm", "online") != "online":
+            raise ValueError(f"this Nash-Q state was learned by solver.algorithm = {state['algorithm']}, not online")
         restore_tabular_state(self, state, "Nash-Q")
         self.Q = state["Q"].to(self.device, torch.float64)
         self.counts = state["counts"].to(self.device, torch.float64)
         self.iteration = int(state["iteration"])
         self.level.load_state_dict(state["level"])
         self.refresh()
+
+
+class VarianceReducedNashQ(NashQ):
+    """Synchronous, variance-reduced Nash-Q on the average cost, in stochastic-shortest-path form.
+
+    Model-free as :class:`OnlineNashQ`: only sampled transitions, but of every cell ``(s, i, j)``
+    in every sweep (the sampler steps any state, as exploring restarts use it), so nothing needs
+    exploring and the deep holding times are sampled as often as the shallow ones.
+
+    *The fixed point.* With holding time 0 as the reference state, the relative values are the
+    costs until the next return to 0, less ``J`` per step (the average cost as a stochastic
+    shortest path, Bertsekas, *Dynamic Programming and Optimal Control* II, sec. 5.3)::
+
+        Q(s, i, j) = E[c + 1{s' != 0} V(s')] - J,    V(s) = val Q(s),    V(0) = 0.
+
+    Relative value iteration's ``V(0)`` would instead have to settle around a renewal cycle that
+    is nearly periodic at deep thresholds, ~``T^2`` sweeps for a cycle of ``T`` steps; here a
+    value has propagated once it has been carried to the next return, ~``T`` sweeps.
+
+    *The level: Newton's method on* ``V_J(0) = 0``. For fixed strategies ``V_J(0)`` falls with
+    slope ``W(0)``, the expected number of steps to return to 0, learned from the same samples,
+    ``W(s, i, j) = 1 + E[1{s' != 0} x(s')' W(s') y(s')]``. After every sweep ``J += V(0) / W(0)``
+    and ``Q -= dJ W`` (the first-order change of the values), so ``V(0)`` stays at 0 and the level
+    and the relative values are those of one Bellman equation: the deep games need that
+    consistency to 0.01% (``benchmarks/large_n_bound.py``).
+
+    *Variance reduction* (Wainwright 2019, "Variance-reduced Q-learning is minimax optimal"). In
+    epochs ``e = 0, 1, ...``: the reference ``V_bar = val Q`` at the epoch's start; ``g``, the mean
+    of ``c + 1{s' != 0} V_bar(s')`` over ``M_e = 64 * 2^e`` sampled successors per cell; then
+    ``L`` sweeps of ``K`` fresh successors per cell::
+
+        Q <- Q + alpha (g - J + mean 1{s' != 0} (V - V_bar)(s') - Q).
+
+    The recentred target's noise scales with ``V - V_bar``, which shrinks as the epochs settle,
+    so ``Q`` carries the error of ``g``, a plain mean of ``M_e`` samples (Q-learning's
+    ``1/n^omega`` steps average like ~``2 n^omega`` samples). ``L`` is three observed mean
+    return times ``W(0)`` (at least 100 sweeps), so it follows the game's depth. The first-epoch
+    sample count, the doubling, ``K`` and ``alpha`` are constants, not tuned per game.
+    """
+
+    FIRST_EPOCH_SAMPLES = 64  # successors per cell in the first epoch's reference mean; doubled every epoch
+    SWEEP_SAMPLES = 4  # K: fresh successors per cell in every sweep
+    STEP = 0.5  # alpha: damping of the sweeps
+    RETURN_TIMES_PER_EPOCH = 3.0  # sweeps per epoch, in observed mean return times W(0)
+    MIN_SWEEPS = 100
+    CHUNK = 1 << 18  # samples per update() while the reference mean is estimated (bounded time per call)
+
+    def __init__(self, env, settings: NashQSettings, device="cpu"):
+        self.settings = settings.validate()
+        self.sampler = env.transition_sampler()
+        self.device = torch.device(device)
+        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
+        self.shape = (N, m, n)
+        check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
+        self.forced = forced_from_masks(*self.sampler.masks())
+        cell = torch.arange(N * m * n, device=self.device)
+        self._cell_state, self._cell_c, self._cell_a = cell // (m * n), (cell // n) % m, cell % n
+        zeros = lambda: torch.zeros(N * m * n, dtype=torch.float64, device=self.device)  # noqa: E731
+        self.Q, self.W, self.counts = zeros(), zeros() + 1.0, zeros()  # counts: samples per cell
+        self.J = 0.0
+        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+        self.V_bar = self.V.clone()
+        self.g, self.g_samples = zeros(), 0
+        self.epoch, self.epoch_samples, self.sweep, self.sweeps = 0, self.FIRST_EPOCH_SAMPLES, 0, 0
+        self.returned = False  # has any sampled transition reached the reference state 0?
+        self.tau = torch.zeros(0, dtype=torch.int64, device=self.device)  # no environments to carry
+        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
+        self.env_steps = 0
+        self.iteration = 0
+
+    @property
+    def n_cells(self) -> int:
+        return self._cell_state.numel()
+
+    def _sample(self, copies: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``copies`` sampled steps of every cell: ``(tau', cost)``, each ``[copies, cells]``."""
+        rep = lambda t: t.repeat(copies)  # noqa: E731
+        tau_next, cost, _, _ = self.sampler.step(rep(self._cell_state), rep(self._cell_c), rep(self._cell_a))
+        self.env_steps += copies * self.n_cells
+        self.counts += copies
+        self.returned = self.returned or bool((tau_next == 0).any())
+        return tau_next.view(copies, -1), cost.view(copies, -1)
+
+    def return_time(self) -> float:
+        """``W(0)``: the learned mean number of steps from holding time 0 back to it."""
+        return float(self.x[0] @ self.W.view(self.shape)[0] @ self.y[0])
+
+    def _solve(self) -> None:
+        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+
+    def update(self) -> None:
+        if self.sweep == 0 and self.g_samples < self.epoch_samples:  # the epoch's reference mean
+            copies = min(self.epoch_samples - self.g_samples, max(1, self.CHUNK // self.n_cells))
+            tau_next, cost = self._sample(copies)
+            self.g += (cost + torch.where(tau_next == 0, 0.0, self.V_bar[tau_next])).sum(0)
+            self.g_samples += copies
+            if self.g_samples == self.epoch_samples:
+                if not self.returned:
+                    raise ValueError("solver.algorithm = variance_reduced: no sampled transition reached state 0, "
+                                     "its reference state; use solver.algorithm = online")
+                self.g /= self.g_samples
+                self.sweeps = round(max(self.MIN_SWEEPS, self.RETURN_TIMES_PER_EPOCH * self.return_time()))
+        else:
+            self._sweep()
+        self.iteration += 1
+
+    def _sweep(self) -> None:
+        N, m, n = self.shape
+        tau_next, _ = self._sample(self.SWEEP_SAMPLES)
+        on = tau_next != 0
+        drift = torch.where(on, self.V[tau_next] - self.V_bar[tau_next], 0.0).mean(0)
+        self.Q += self.STEP * (self.g - self.J + drift - self.Q)
+        W_played = torch.einsum("si,sij,sj->s", self.x, self.W.view(self.shape), self.y)
+        self.W += self.STEP * (1.0 + torch.where(on, W_played[tau_next], 0.0).mean(0) - self.W)
+        self._solve()
+        dJ = float(self.V[0]) / self.return_time()  # Newton on V_J(0) = 0; W(0) >= 1
+        self.J += dJ
+        self.Q -= dJ * self.W
+        self._solve()
+        self.sweep += 1
+        if self.sweep == self.sweeps:  # the epoch ends: a new reference, twice the samples
+            self.V_bar = self.V.clone()
+            self.g.zero_()
+            self.g_samples, self.sweep = 0, 0
+            self.epoch += 1
+            self.epoch_samples *= 2
+
+    @property
+    def value_estimate(self) -> float:
+        return float(self.J)
+
+    def diagnostics(self) -> dict:
+        return {"train/value_estimate": self.value_estimate, "train/return_time": self.return_time(),
+                "train/epoch": float(self.epoch), "train/reference_samples": float(self.epoch_samples)}
+
+    _SCALARS = ("J", "g_samples", "epoch", "epoch_samples", "sweep", "sweeps", "returned", "iteration")
+
+    def state_dict(self) -> dict:
+        return {"Q": self.Q.cpu().clone(), "W": self.W.cpu().clone(), "counts": self.counts.cpu().clone(),
+                "V_bar": self.V_bar.cpu().clone(), "g": self.g.cpu().clone(), "algorithm": "variance_reduced",
+                **{k: getattr(self, k) for k in self._SCALARS}, **tabular_state(self)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("algorithm") != "variance_reduced":
+            raise ValueError("this Nash-Q state was learned by solver.algorithm = online, not variance_reduced")
+        restore_tabular_state(self, state, "Nash-Q")
+        for k in ("Q", "W", "counts", "V_bar", "g"):
+            setattr(self, k, state[k].to(self.device, torch.float64))
+        for k in self._SCALARS:
+            setattr(self, k, type(getattr(self, k))(state[k]))
+        self._solve()
 
 
 # ------------------------------------------------------------------------------------------------
