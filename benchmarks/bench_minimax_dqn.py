@@ -82,8 +82,10 @@ def main() -> None:
     g = game_of(["system=integrator", "game=lossy", "game.N=5000"])
     ex = solve(g)
     dqn_report(g, args.large_s, DQNSettings(**long), "N = 5000", 0.02)
-    nq = NashQ(SchedulingGameEnv(g, seed=1), NashQSettings(steps=10**12, eps_decay_steps=10**9, reset_prob=0.1,
-                                                            seed=args.seed))
+    # the online algorithm, against which the README's comparison was measured (the default for this
+    # objective, variance_reduced, is measured on the large-N family: bench_large_n.py)
+    nq = NashQ(SchedulingGameEnv(g, seed=1), NashQSettings(algorithm="online", steps=10**12, eps_decay_steps=10**9,
+                                                            reset_prob=0.1, seed=args.seed))
     rel, dt, env_rate, _ = run_for(nq, args.large_s, g, ex.value, lambda q: (q.x.numpy(), q.y.numpy()))
     trail = ", ".join(f"{r:.4f}" for r in rel)
     print(f"  {'N = 5000':22s} tabular Nash-Q NashConv/J~ at 1/4, 1/2, all of the budget: {trail}; "

@@ -83,7 +83,10 @@ def model_based_curve(game, value, seed, max_steps):
 
 
 def nash_q_curve(game, value, max_steps):
-    learner = NashQ(SchedulingGameEnv(game, seed=1), defaults(NashQSettings, "nash_q", steps=max_steps))
+    # online Nash-Q, against which the README's savings were measured (the default for the average
+    # objective is now variance_reduced: not re-run here)
+    learner = NashQ(SchedulingGameEnv(game, seed=1), defaults(NashQSettings, "nash_q", steps=max_steps,
+                                                              algorithm="online"))
     marks = sorted({int(m) for m in np.geomspace(1e6, max_steps, 16)} | {max_steps})
     curve, train_s = [], 0.0
     for mark in marks:

@@ -8,6 +8,8 @@ run (conf/solver/nash_q.yaml) at every lam_a in 0.35..0.90: NashConv relative to
 
     python benchmarks/bench_nash_q.py            # everything (~6 minutes)
     python benchmarks/bench_nash_q.py --quick    # throughput and lam_a in {0.4, 0.6}
+    python benchmarks/bench_nash_q.py --algorithm online   # the online algorithm (auto: variance_reduced
+                                                           # for the average objective)
 """
 
 from __future__ import annotations
@@ -35,17 +37,23 @@ def game_at(lam_a):
         return build_model([f"game.lam_a={lam_a}"])[1]
 
 
+ALGORITHM = "auto"
+
+
 def default_settings(**kw):
     """The settings of conf/solver/nash_q.yaml (the command line's defaults), with changes."""
     cfg = dict(OmegaConf.load(conf_dir() / "solver" / "nash_q.yaml"))
-    cfg.update(kw)
+    cfg.update({"algorithm": ALGORITHM, **kw})
     return NashQSettings.from_config(cfg)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--algorithm", default="auto", choices=["auto", "variance_reduced", "online"])
     args = ap.parse_args()
+    global ALGORITHM
+    ALGORITHM = args.algorithm
     torch.set_num_threads(2)
 
     g = game_at(0.5)
@@ -54,7 +62,9 @@ def main() -> None:
         learner.update()
     t = time.perf_counter()
     n0 = learner.env_steps
-    for _ in range(100):
+    # a fixed number of env steps, not of updates: variance_reduced alternates large reference
+    # chunks with sweeps of a few samples per cell
+    while learner.env_steps - n0 < 5 * 10**7:
         learner.update()
     rate = (learner.env_steps - n0) / (time.perf_counter() - t)
     print(f"throughput: {rate:.3g} env-steps/s (target 1e7), {rate / OPENSPIEL_STEPS_PER_S:.3g}x OpenSpiel's ~500/s")
@@ -64,7 +74,9 @@ def main() -> None:
     print("\nNashConv / J~ against env steps at lam_a = 0.4 (exact J~ = %.2f):" % ex.value)
     checkpoints = [10**7, 3 * 10**7, 10**8, 3 * 10**8] if not args.quick else [10**7, 3 * 10**7, 10**8]
     for objective in ("average", "discounted", "discounted_plain"):
-        learner = NashQ(SchedulingGameEnv(g), default_settings(objective=objective, eta=1 - 1e-8))
+        # variance_reduced learns the average cost only: the discounted objectives are online's
+        algorithm = ALGORITHM if objective == "average" else "auto"
+        learner = NashQ(SchedulingGameEnv(g), default_settings(objective=objective, eta=1 - 1e-8, algorithm=algorithm))
         row = []
         for c in checkpoints:
             while learner.env_steps < c:

@@ -60,7 +60,7 @@ def test_nash_q_learns_a_multilevel_game(paper_system):
     g = quiet_game(paper_system, N=12, success=[[0.0, 0.0, 0.0], [0.9, 0.6, 0.35], [0.98, 0.8, 0.6]],
                    cost_controller=[0.0, 1000.0, 2500.0], cost_attacker=[0.0, 800.0, 2000.0])
     exact = solve_stationary(g)
-    s = NashQSettings(steps=6_000_000, batch=20_000, eps_decay_steps=4_000_000, seed=2)
+    s = NashQSettings(steps=6_000_000, seed=2)  # the default algorithm (variance_reduced), 3x3 stage games
     learner = NashQ(SchedulingGameEnv(g, seed=3), s)
     while learner.env_steps < s.steps:
         learner.update()

@@ -20,7 +20,9 @@ TINY = ["solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.batch=20000", "s
 # what may differ between a resumed and an uninterrupted run: timings, paths and the command line
 RUN_SPECIFIC = {"train_s", "solve_s", "env_steps_per_s", "checkpoint", "config_hash"}
 
-SMALL = NashQSettings(steps=4_000_000, batch=20_000, eps_decay_steps=3_000_000, reset_prob=0.1, seed=3)
+SMALL = NashQSettings(steps=4_000_000, seed=3)  # the default algorithm: variance_reduced
+ONLINE = NashQSettings(algorithm="online", steps=4_000_000, batch=20_000, eps_decay_steps=3_000_000, reset_prob=0.1,
+                       seed=3)
 
 
 def train(env, settings):
@@ -35,9 +37,10 @@ def small_game(paper_system):
     return make_game(paper_system, N=12, lam_a=0.45)
 
 
-def test_converges_to_exact_equilibrium_on_small_game(small_game):
+@pytest.mark.parametrize("settings", [SMALL, ONLINE], ids=["variance_reduced", "online"])
+def test_converges_to_exact_equilibrium_on_small_game(small_game, settings):
     exact = solve_stationary(small_game)
-    learner = train(SchedulingGameEnv(small_game, seed=1), SMALL)
+    learner = train(SchedulingGameEnv(small_game, seed=1), settings)
     x, y = learner.x.numpy(), learner.y.numpy()
     nc = nash_conv(small_game, x, y)["nash_conv"]
     assert nc <= 0.01 * exact.value  # tolerance: NashConv within 1% of the exact value
@@ -46,7 +49,7 @@ def test_converges_to_exact_equilibrium_on_small_game(small_game):
 
 
 def test_discounted_objective_learns_too(small_game):
-    s = NashQSettings(**{**SMALL.__dict__, "objective": "discounted", "eta": 0.99})
+    s = NashQSettings(**{**ONLINE.__dict__, "algorithm": "auto", "objective": "discounted", "eta": 0.99})
     g = make_game(small_game.system, N=12, lam_a=0.45, objective="discounted", eta=0.99)
     learner = train(SchedulingGameEnv(g, seed=1), s)
     exact = solve_stationary(g)
@@ -84,11 +87,12 @@ def test_learner_is_built_from_the_environment_alone(small_game):
     assert all(not isinstance(v, torch.Tensor) for v in public.values())
 
 
-@pytest.mark.parametrize("algorithm", ["variance_reduced", "online"])
-def test_resume_equals_uninterrupted_run(small_game, algorithm):
-    full = NashQSettings(**{**SMALL.__dict__, "steps": 600_000, "algorithm": algorithm})
+@pytest.mark.parametrize("base", [SMALL, ONLINE], ids=["variance_reduced", "online"])
+def test_resume_equals_uninterrupted_run(small_game, base):
+    algorithm = base.algorithm
+    full = NashQSettings(**{**base.__dict__, "steps": 600_000})
     a = train(SchedulingGameEnv(small_game, seed=1), full)
-    half = NashQSettings(**{**SMALL.__dict__, "steps": 300_000, "algorithm": algorithm})
+    half = NashQSettings(**{**base.__dict__, "steps": 300_000})
     b = train(SchedulingGameEnv(small_game, seed=1), half)
     state = b.state_dict()
     c = NashQ(SchedulingGameEnv(small_game, seed=99), full)  # a different env seed: restored from state
@@ -97,8 +101,7 @@ def test_resume_equals_uninterrupted_run(small_game, algorithm):
         c.update()
     assert torch.equal(a.Q, c.Q) and torch.equal(a.counts, c.counts)
     assert type(a) is type(c) and type(a).__name__ == {"online": "OnlineNashQ"}.get(algorithm, "VarianceReducedNashQ")
-    other = NashQ(SchedulingGameEnv(small_game, seed=1),
-                  NashQSettings(**{**full.__dict__, "algorithm": "online" if algorithm != "online" else "variance_reduced"}))
+    other = NashQ(SchedulingGameEnv(small_game, seed=1), ONLINE if algorithm != "online" else SMALL)
     with pytest.raises(ValueError, match="solver.algorithm"):
         other.load_state_dict(state)  # a state of the other algorithm
 
@@ -110,6 +113,12 @@ def test_bad_settings_are_refused():
                dict(algorithm="variance_reduced", level_fraction=0.1)):
         with pytest.raises(ConfigError, match="solver\\."):
             NashQSettings(**kw).validate()
+
+
+def test_online_settings_under_the_variance_reduced_algorithm_are_warned_about(small_game):
+    with pytest.warns(UserWarning, match="solver.batch, solver.omega: settings of solver.algorithm = online"):
+        learner = NashQ(SchedulingGameEnv(small_game), NashQSettings(batch=1000, omega=0.8))
+    assert learner.algorithm == "variance_reduced"
 
 
 def test_q_learning_attacker_reaches_best_response(small_game):

@@ -20,6 +20,7 @@ skip_existing: true
 threads: 1           # one torch thread per job: the launcher runs jobs side by side
 solver:
   steps: 200000000   # Nash-Q's budget per point (ignored by the exact solver)
+  algorithm: online  # the paper's learner (online Nash-Q), with which the figures in docs/ were made
   progress: false
 
 hydra:

@@ -3,7 +3,7 @@ name: nash_q
 objective: null           # null: game.objective | average (RVI: c + V(s') - V(0)) | discounted (c + eta V(s') - V(0)) | discounted_plain
 eta: null                 # must be null or game.eta: the learned pair is judged under game.eta
 algorithm: auto           # auto (variance_reduced for objective=average on one plant, else online) | variance_reduced | online
-steps: null               # env-steps budget; null: until solver.time_limit if one is set, else 3e8 (about 30-40 s on 2 cores)
+steps: null               # env-steps budget; null: until solver.time_limit if one is set, else 3e8 (about 15 s on 2 cores; online: 30-40 s)
 batch: 100000             # parallel environments (online; so are omega .. level_fraction)
 omega: 0.7                # step size 1 / n^omega per (state, joint action)
 eps_start: 0.2            # uniform exploration, decaying linearly (GLIE) ...

@@ -94,7 +94,7 @@ class LearnerSpec:
 
 
 def _nash_q_report(learner, settings, train_s, start) -> dict:
-    return {"learning_objective": settings.objective}
+    return {"learning_objective": settings.objective, "algorithm": learner.algorithm}
 
 
 def _dqn_report(learner, settings, train_s, start) -> dict:

@@ -17,7 +17,8 @@ the stage-game equilibria of ``Q`` (eq. policy, solved exactly by :mod:`dosrl.ma
   ``(s, nu, a)`` with ``index_add`` and applied with step sizes ``1 / n^omega`` from the visit
   counts ``n``. The objectives below are its targets.
 
-Objectives (``solver.objective``):
+Objectives (``solver.objective``), as ``online`` learns them (``variance_reduced``: the average
+cost only, see :class:`VarianceReducedNashQ`):
 
 * ``average`` (default) — relative-value (RVI) Nash-Q on the average cost ``J~``:
   ``target = c + V(s') - V(0)``, where ``V(s) = val Q(s)``; ``V(0)`` converges to ``J~``.
@@ -35,6 +36,7 @@ masks allow one action each, and ``V(N-1) = Q(N-1, forced)``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +63,7 @@ __all__ = ["NashQSettings", "NashQ", "OnlineNashQ", "VarianceReducedNashQ", "QLe
 
 OBJECTIVES = ("average", "discounted", "discounted_plain")
 ALGORITHMS = ("auto", "variance_reduced", "online")
+ONLINE_ONLY = ("batch", "omega", "eps_start", "eps_end", "eps_decay_steps", "reset_prob")  # variance_reduced ignores them
 # Q and the visit counts (float64), and the batched stage solver's working set at every state
 TABLE_BYTES_PER_CELL = 8 * 12
 
@@ -71,7 +74,7 @@ class NashQSettings(LearnerSettings):
     ``conf/solver/nash_q.yaml`` (a test keeps the two equal)."""
 
     objective: str = "average"  # average | discounted | discounted_plain
-    algorithm: str = "auto"  # auto | variance_reduced | online; the settings below to seed are online's
+    algorithm: str = "auto"  # auto | variance_reduced | online (batch .. level_fraction are online's alone)
     eta: float = 1.0 - 1e-8  # discount for the discounted objectives
     steps: int = 300_000_000  # env-steps budget (all parallel environments together)
     batch: int = 100_000  # parallel environments
@@ -137,6 +140,8 @@ class NashQ:
 
 class OnlineNashQ(NashQ):
     """Nash-Q on the batch's own transitions, with exploration and exploring restarts."""
+
+    algorithm = "online"
 
     def __init__(self, env, settings: NashQSettings, device="cpu"):
         self.settings = settings.validate()
@@ -282,8 +287,15 @@ class VarianceReducedNashQ(NashQ):
     MIN_SWEEPS = 100
     CHUNK = 1 << 18  # samples per update() while the reference mean is estimated (bounded time per call)
 
+    algorithm = "variance_reduced"
+
     def __init__(self, env, settings: NashQSettings, device="cpu"):
         self.settings = settings.validate()
+        defaults = NashQSettings()
+        changed = [f"solver.{k}" for k in ONLINE_ONLY if getattr(settings, k) != getattr(defaults, k)]
+        if changed:
+            warnings.warn(f"{', '.join(changed)}: settings of solver.algorithm = online, which variance_reduced "
+                          "ignores (set solver.algorithm = online to use them)", stacklevel=2)
         self.sampler = env.transition_sampler()
         self.device = torch.device(device)
         N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
