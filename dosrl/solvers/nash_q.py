@@ -130,6 +130,31 @@ class NashQ:
             cls = VarianceReducedNashQ if settings.validate().algorithm_for(shape) == "variance_reduced" else OnlineNashQ
         return object.__new__(cls)
 
+    algorithm: str  # the subclass's own value of solver.algorithm
+
+    def _setup(self, env, settings: NashQSettings, device) -> tuple[int, int, int]:
+        """What both algorithms start with: settings, sampler, device, table shape (checked against
+        memory), the forced pair and the learner's generator. Returns ``(N, m, n)``."""
+        self.settings = settings.validate()
+        self.sampler = env.transition_sampler()
+        self.device = torch.device(device)
+        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
+        self.shape = (N, m, n)
+        check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
+        self.forced = forced_from_masks(*self.sampler.masks())
+        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
+        return N, m, n
+
+    def _solve(self) -> None:
+        """Re-solve the stage games of every state."""
+        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+
+    def _check_saved_algorithm(self, state: dict) -> None:
+        """Refuse a state learned by the other algorithm (states without the key are online's)."""
+        saved = state.get("algorithm", "online")
+        if saved != self.algorithm:
+            raise ValueError(f"this Nash-Q state was learned by solver.algorithm = {saved}, not {self.algorithm}")
+
     def policy(self) -> tuple[np.ndarray, np.ndarray]:
         """The stage-game equilibria of the current ``Q`` (eq. policy) at every state."""
         return self.x.cpu().numpy().copy(), self.y.cpu().numpy().copy()
@@ -144,17 +169,10 @@ class OnlineNashQ(NashQ):
     algorithm = "online"
 
     def __init__(self, env, settings: NashQSettings, device="cpu"):
-        self.settings = settings.validate()
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
-        self.shape = (N, m, n)
-        check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
-        self.forced = forced_from_masks(*self.sampler.masks())
+        N, m, n = self._setup(env, settings, device)
         self.Q = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.counts = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.tau = torch.zeros(settings.batch, dtype=torch.int64, device=self.device)
-        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
         # the last environments play the learned pair as it stands and measure its level
         fraction = settings.level_fraction if settings.objective == "average" else 0.0
         self.level = OnPolicyLevel.in_batch(self.tau, fraction, N, self.gen)
@@ -168,7 +186,7 @@ class OnlineNashQ(NashQ):
         updated change, and on a product state space (a network game: no forced state) most are
         untouched, so only those are solved again."""
         if states is None or self.forced is not None or 2 * states.numel() > self.shape[0]:
-            self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+            self._solve()
             return
         V, x, y = matrix_game.solve(self.Q.view(self.shape)[states])
         self.V[states], self.x[states], self.y[states] = V, x, y
@@ -232,8 +250,7 @@ class OnlineNashQ(NashQ):
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if state.get("algorithm", "online") != "online":
-            raise ValueError(f"this Nash-Q state was learned by solver.algorithm = {state['algorithm']}, not online")
+        self._check_saved_algorithm(state)
         restore_tabular_state(self, state, "Nash-Q")
         self.Q = state["Q"].to(self.device, torch.float64)
         self.counts = state["counts"].to(self.device, torch.float64)
@@ -290,30 +307,23 @@ class VarianceReducedNashQ(NashQ):
     algorithm = "variance_reduced"
 
     def __init__(self, env, settings: NashQSettings, device="cpu"):
-        self.settings = settings.validate()
+        N, m, n = self._setup(env, settings, device)
         defaults = NashQSettings()
         changed = [f"solver.{k}" for k in ONLINE_ONLY if getattr(settings, k) != getattr(defaults, k)]
         if changed:
             warnings.warn(f"{', '.join(changed)}: settings of solver.algorithm = online, which variance_reduced "
                           "ignores (set solver.algorithm = online to use them)", stacklevel=2)
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
-        self.shape = (N, m, n)
-        check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
-        self.forced = forced_from_masks(*self.sampler.masks())
         cell = torch.arange(N * m * n, device=self.device)
         self._cell_state, self._cell_c, self._cell_a = cell // (m * n), (cell // n) % m, cell % n
         zeros = lambda: torch.zeros(N * m * n, dtype=torch.float64, device=self.device)  # noqa: E731
         self.Q, self.W, self.counts = zeros(), zeros() + 1.0, zeros()  # counts: samples per cell
         self.J = 0.0
-        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
+        self._solve()
         self.V_bar = self.V.clone()
         self.g, self.g_samples = zeros(), 0
         self.epoch, self.epoch_samples, self.sweep, self.sweeps = 0, self.FIRST_EPOCH_SAMPLES, 0, 0
         self.returned = False  # has any sampled transition reached the reference state 0?
         self.tau = torch.zeros(0, dtype=torch.int64, device=self.device)  # no environments to carry
-        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
         self.env_steps = 0
         self.iteration = 0
 
@@ -334,9 +344,6 @@ class VarianceReducedNashQ(NashQ):
         """``W(0)``: the learned mean number of steps from holding time 0 back to it."""
         return float(self.x[0] @ self.W.view(self.shape)[0] @ self.y[0])
 
-    def _solve(self) -> None:
-        self.V, self.x, self.y = matrix_game.solve_stage(self.Q.view(self.shape), self.forced)
-
     def update(self) -> None:
         if self.sweep == 0 and self.g_samples < self.epoch_samples:  # the epoch's reference mean
             copies = min(self.epoch_samples - self.g_samples, max(1, self.CHUNK // self.n_cells))
@@ -354,7 +361,6 @@ class VarianceReducedNashQ(NashQ):
         self.iteration += 1
 
     def _sweep(self) -> None:
-        N, m, n = self.shape
         tau_next, _ = self._sample(self.SWEEP_SAMPLES)
         on = tau_next != 0
         drift = torch.where(on, self.V[tau_next] - self.V_bar[tau_next], 0.0).mean(0)
@@ -386,12 +392,11 @@ class VarianceReducedNashQ(NashQ):
 
     def state_dict(self) -> dict:
         return {"Q": self.Q.cpu().clone(), "W": self.W.cpu().clone(), "counts": self.counts.cpu().clone(),
-                "V_bar": self.V_bar.cpu().clone(), "g": self.g.cpu().clone(), "algorithm": "variance_reduced",
+                "V_bar": self.V_bar.cpu().clone(), "g": self.g.cpu().clone(), "algorithm": self.algorithm,
                 **{k: getattr(self, k) for k in self._SCALARS}, **tabular_state(self)}
 
     def load_state_dict(self, state: dict) -> None:
-        if state.get("algorithm") != "variance_reduced":
-            raise ValueError("this Nash-Q state was learned by solver.algorithm = online, not variance_reduced")
+        self._check_saved_algorithm(state)
         restore_tabular_state(self, state, "Nash-Q")
         for k in ("Q", "W", "counts", "V_bar", "g"):
             setattr(self, k, state[k].to(self.device, torch.float64))
