@@ -166,19 +166,23 @@ def _summary(tmp_path, run):
     return json.loads((tmp_path / run / "summary.json").read_text())
 
 
-def test_cli_resume_equals_the_uninterrupted_run(tmp_path):
-    assert run_dosrl(tmp_path, *TINY, "solver.steps=2000000", run="full").returncode == 0
-    assert run_dosrl(tmp_path, *TINY, "solver.steps=1000000", run="half").returncode == 0
+@pytest.mark.parametrize("algorithm", ["online", "variance_reduced"])
+def test_cli_resume_equals_the_uninterrupted_run(tmp_path, algorithm):
+    args = [*TINY, f"solver.algorithm={algorithm}"]
+    assert run_dosrl(tmp_path, *args, "solver.steps=2000000", run="full").returncode == 0
+    assert run_dosrl(tmp_path, *args, "solver.steps=1000000", run="half").returncode == 0
     half = _summary(tmp_path, "half")
-    proc = run_dosrl(tmp_path, *TINY, "solver.steps=2000000", f"solver.resume={half['checkpoint']}", run="resumed")
+    proc = run_dosrl(tmp_path, *args, "solver.steps=2000000", f"solver.resume={half['checkpoint']}", run="resumed")
     assert proc.returncode == 0, proc.stderr[-2000:]
     full, resumed = _summary(tmp_path, "full"), _summary(tmp_path, "resumed")
     assert set(full) == set(resumed)
     for key in sorted(set(full) - RUN_SPECIFIC):
         assert resumed[key] == full[key], key
-    # every point, the first too (the default algorithm, variance_reduced, samples in chunks: the first
-    # evaluation follows the first update at or past 500,000 steps)
-    assert len(full["history"]) == 4 and 500_000 <= full["history"][0]["env_steps"] < 800_000
+    assert len(full["history"]) == 4  # every point, the first too
+    if algorithm == "online":  # whole batches: the evaluations fall on multiples of eval_every
+        assert full["history"][0]["env_steps"] == 500_000
+    else:  # sampled in chunks: the first evaluation follows the first update at or past 500,000 steps
+        assert 500_000 <= full["history"][0]["env_steps"] < 800_000
 
 
 def test_cli_resume_refusals(tmp_path):
