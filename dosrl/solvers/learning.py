@@ -16,6 +16,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from .. import checks
 from ..errors import ConfigError
 from ..policies import cdf_table, inverse_cdf
 
@@ -73,6 +74,18 @@ class LearnerSettings:
 
     def validate(self):  # pragma: no cover - every learner overrides it
         return self
+
+    def validate_exploration(self) -> None:
+        """The settings every sampling learner has: the epsilon schedule, exploring restarts and
+        the seed, and the measured level's share of the environments where the learner has one."""
+        self.eps_decay_steps = checks.integer("solver.eps_decay_steps", self.eps_decay_steps)
+        for name in ("eps_start", "eps_end", "reset_prob"):
+            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
+        self.seed = checks.integer("solver.seed", self.seed, 0)
+        if hasattr(self, "level_fraction"):
+            # at least one environment must explore and restart: 1 would leave none
+            self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0,
+                                                high_open=True)
 
     @classmethod
     def from_config(cls, cfg, **fallback):

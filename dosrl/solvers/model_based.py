@@ -76,12 +76,10 @@ class ModelBasedSettings(LearnerSettings):
         checks.choice("solver.objective", self.objective, OBJECTIVES)
         if self.objective == "discounted":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
-        for name in ("steps", "n_envs", "solve_every", "min_visits", "eps_decay_steps"):
+        for name in ("steps", "n_envs", "solve_every", "min_visits"):
             setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
-        self.seed = checks.integer("solver.seed", self.seed, 0)
+        self.validate_exploration()
         self.bonus = checks.number("solver.bonus", self.bonus, 0.0)
-        for name in ("eps_start", "eps_end", "reset_prob"):
-            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
         return self
 
 

@@ -94,14 +94,10 @@ class NashQSettings(LearnerSettings):
                               f"not solver.objective = {self.objective!r}; use solver.algorithm = online")
         if self.objective != "average":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
-        for name in ("steps", "batch", "eps_decay_steps"):
+        for name in ("steps", "batch"):
             setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
-        self.seed = checks.integer("solver.seed", self.seed, 0)
         self.omega = checks.number("solver.omega", self.omega, 0.5, 1.0, low_open=True)
-        for name in ("eps_start", "eps_end", "reset_prob"):
-            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
-        # at least one environment must explore and restart: 1 would leave none
-        self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0, high_open=True)
+        self.validate_exploration()
         if self.algorithm == "variance_reduced" and self.level_fraction > 0:
             raise ConfigError(f"solver.level_fraction = {self.level_fraction} is a setting of solver.algorithm = online "
                               "(variance_reduced finds its level by a Newton step); set it to 0")
