@@ -13,7 +13,7 @@ from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
 from dosrl.game import make_game
 from dosrl.solvers.exact import solve_stationary
-from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN
+from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN, features
 
 from .test_cli import run_dosrl
 
@@ -189,7 +189,7 @@ def test_checkpoint_round_trip_and_resume(easy_game):
     (dict(variant="triple"), "solver.variant"), (dict(n_envs=0), "solver.n_envs"),
     (dict(regression="lasso"), "solver.regression"), (dict(trace_lambda=1.5), "solver.trace_lambda"),
     (dict(policy_average=0.0), "solver.policy_average"), (dict(eps_alpha=-1.0), "solver.eps_alpha"),
-    (dict(level_fraction=1.0), "solver.level_fraction"),
+    (dict(level_fraction=1.0), "solver.level_fraction"), (dict(fourier_linear=-1), "solver.fourier_linear"),
     (dict(n_envs=4096, buffer_size=4096, batch_size=1024), "solver.buffer_size"),
 ])
 def test_bad_settings_are_refused(kw, field):
@@ -222,3 +222,33 @@ def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert "solver.hidden = 32 (checkpoint: 64)" in proc.stderr and "solver.n_envs = 512" in proc.stderr
     assert not (tmp_path / "refused").exists()
+
+
+def test_linear_fourier_features_resolve_deep_holding_times():
+    N = 2000
+    tau = torch.tensor([1000, 1010])
+    log_only, both = features(tau, N, 4), features(tau, N, 4, k_linear=32)
+    assert log_only.shape == (2, 2 + 2 * 4) and both.shape == (2, 2 + 2 * 4 + 2 * 32)
+    assert torch.equal(both[:, :10], log_only)  # the log-scale part is unchanged
+    # 10 steps apart at tau ~ 1000: z = log(1 + tau) / log(N) barely moves, pi j u with j = 32 by 0.5 rad
+    assert float((log_only[1] - log_only[0]).abs().max()) < 0.05
+    assert float((both[1, 10:] - both[0, 10:]).abs().max()) > 0.3
+    u = 1000 / (N - 1)
+    assert float(both[0, 10 + 31]) == pytest.approx(math.cos(math.pi * 32 * u), abs=1e-5)
+    assert float(both[0, 10 + 32 + 31]) == pytest.approx(math.sin(math.pi * 32 * u), abs=1e-5)
+
+
+def test_gradient_steps_fit_given_cell_targets(easy_game):
+    """The regression alone, on fixed targets: the loss falls and the decoded Q approaches them."""
+    learner = MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL, fourier_linear=4))
+    N, (m, n) = learner.N, learner.shape
+    tau = torch.arange(N)
+    target = (10.0 + 3.0 * tau.double())[:, None] + torch.tensor([0.0, 1.0, 2.0, -1.0], dtype=torch.float64)
+    cells = TensorDict({"tau": tau, "target": target, "weight": torch.ones(N, m * n)}, batch_size=[N])
+    learner.scale.fit(tau.repeat_interleave(m * n), target.reshape(-1))
+    first = learner.gradient_step(cells)
+    for _ in range(1500):
+        last = learner.gradient_step(cells)
+    assert learner.grad_steps == 1501 and last < 0.01 * first
+    err = (learner.matrices().reshape(N, -1) - target).abs().max()
+    assert float(err) < 0.05 * float(target.abs().max())

@@ -15,6 +15,7 @@ lr: 0.001
 hidden: 64
 depth: 3
 fourier: 12             # Fourier features of log(1 + tau)
+fourier_linear: 0       # Fourier features of tau / (N - 1), for resolution at deep holding times; 0: none
 eps_start: 0.3          # exploration of the most exploring environment ...
 eps_end: 0.02           # ... decaying linearly to this ...
 eps_decay_steps: 20000000  # ... over this many env steps

@@ -115,6 +115,7 @@ class DQNSettings(LearnerSettings):
     hidden: int = 64
     depth: int = 3
     fourier: int = 12  # Fourier features of log(1 + tau)
+    fourier_linear: int = 0  # Fourier features of tau / (N - 1): resolution at deep holding times; 0: none
     eps_start: float = 0.3  # exploration of the most exploring environment ...
     eps_end: float = 0.02  # ... decaying linearly to this ...
     eps_decay_steps: int = 20_000_000  # ... over this many env steps
@@ -133,19 +134,17 @@ class DQNSettings(LearnerSettings):
         if self.variant == "discounted":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
         for name in ("steps", "n_envs", "buffer_size", "batch_size", "updates_per_iter", "target_every", "hidden",
-                     "depth", "fourier", "eps_decay_steps"):
+                     "depth", "fourier"):
             setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
+        self.fourier_linear = checks.integer("solver.fourier_linear", self.fourier_linear, 0)
         self.buckets = checks.integer("solver.buckets", self.buckets, 2)
         self.warmup_steps = checks.integer("solver.warmup_steps", self.warmup_steps, 0)
-        self.seed = checks.integer("solver.seed", self.seed, 0)
         self.lr = checks.number("solver.lr", self.lr, 0.0, low_open=True)
         self.grad_clip = checks.number("solver.grad_clip", self.grad_clip, 0.0, low_open=True)
         self.eps_alpha = checks.number("solver.eps_alpha", self.eps_alpha, 0.0)
         self.policy_average = checks.number("solver.policy_average", self.policy_average, 0.0, 1.0, low_open=True)
-        for name in ("trace_lambda", "eps_start", "eps_end", "reset_prob"):
-            setattr(self, name, checks.number(f"solver.{name}", getattr(self, name), 0.0, 1.0))
-        # at least one environment must explore and restart: 1 would leave none
-        self.level_fraction = checks.number("solver.level_fraction", self.level_fraction, 0.0, 1.0, high_open=True)
+        self.trace_lambda = checks.number("solver.trace_lambda", self.trace_lambda, 0.0, 1.0)
+        self.validate_exploration()
         if self.batch_size > self.buffer_size:
             raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
         if self.buffer_size < 2 * self.n_envs:
@@ -154,15 +153,21 @@ class DQNSettings(LearnerSettings):
         return self
 
 
-def features(tau: torch.Tensor, N: int, k: int) -> torch.Tensor:
-    """``[tau/(N-1), z, cos(pi j z), sin(pi j z)]_{j=1..k}`` with ``z = log(1+tau)/log(N)``:
-    fine resolution at small holding times (where thresholds sit), smooth far out."""
+def features(tau: torch.Tensor, N: int, k: int, k_linear: int = 0) -> torch.Tensor:
+    """``[u, z, cos(pi j z), sin(pi j z)]_{j=1..k}`` with ``u = tau/(N-1)``, ``z = log(1+tau)/log(N)``:
+    fine resolution at small holding times (where thresholds sit), smooth far out; then
+    ``[cos(pi j u), sin(pi j u)]_{j=1..k_linear}``, the same resolution at every depth (a deep
+    game's thresholds and mixing states sit where ``z`` is coarse)."""
     t = tau.to(torch.float32)
     z = torch.log1p(t) / math.log(max(N, 2))
     u = t / max(N - 1, 1)
     j = torch.arange(1, k + 1, dtype=torch.float32, device=tau.device)
     ang = math.pi * z.unsqueeze(-1) * j
-    return torch.cat([u.unsqueeze(-1), z.unsqueeze(-1), torch.cos(ang), torch.sin(ang)], dim=-1)
+    out = [u.unsqueeze(-1), z.unsqueeze(-1), torch.cos(ang), torch.sin(ang)]
+    if k_linear:
+        ang = math.pi * u.unsqueeze(-1) * torch.arange(1, k_linear + 1, dtype=torch.float32, device=tau.device)
+        out += [torch.cos(ang), torch.sin(ang)]
+    return torch.cat(out, dim=-1)
 
 
 class StateCoding:
@@ -171,23 +176,23 @@ class StateCoding:
     concatenated, and the state's depth ``max_k tau_k`` that keys the target statistics (the
     costs grow with the deepest holding time)."""
 
-    def __init__(self, state_shape, fourier: int, device):
-        self.K, self.N, self.fourier = len(state_shape), int(state_shape[0]), fourier
+    def __init__(self, state_shape, fourier: int, device, fourier_linear: int = 0):
+        self.K, self.N, self.fourier, self.fourier_linear = len(state_shape), int(state_shape[0]), fourier, fourier_linear
         if any(int(d) != self.N for d in state_shape):
             raise ValueError(f"minimax-DQN needs the same truncation on every link, got state shape {tuple(state_shape)}")
         self.strides = torch.as_tensor([self.N ** (self.K - 1 - k) for k in range(self.K)], device=device)
 
     @property
     def in_features(self) -> int:
-        return self.K * (2 + 2 * self.fourier)
+        return self.K * (2 + 2 * self.fourier + 2 * self.fourier_linear)
 
     def taus(self, state: torch.Tensor) -> torch.Tensor:
         return (state.unsqueeze(-1) // self.strides) % self.N
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         if self.K == 1:
-            return features(state, self.N, self.fourier)
-        return features(self.taus(state), self.N, self.fourier).flatten(-2)
+            return features(state, self.N, self.fourier, self.fourier_linear)
+        return features(self.taus(state), self.N, self.fourier, self.fourier_linear).flatten(-2)
 
     def depth(self, state: torch.Tensor) -> torch.Tensor:
         return state if self.K == 1 else self.taus(state).amax(-1)
@@ -302,7 +307,8 @@ class MinimaxDQN:
         self.eps_power = 1.0 + s.eps_alpha * torch.linspace(0.0, 1.0, s.n_envs, dtype=torch.float64, device=self.device)
         torch.manual_seed(s.seed)
         check_table_memory("solver=minimax_dqn", N, m, n, MATRIX_BYTES_PER_CELL)
-        self.coding = StateCoding(getattr(self.sampler, "state_shape", (N,)), s.fourier, self.device)
+        self.coding = StateCoding(getattr(self.sampler, "state_shape", (N,)), s.fourier, self.device,
+                                  s.fourier_linear)
         mlp = MLP(in_features=self.coding.in_features, out_features=m * n, depth=s.depth, num_cells=s.hidden,
                   activation_class=nn.SiLU, device=self.device)
         self.network = TensorDictModule(mlp, in_keys=["features"], out_keys=["q_normalised"])
@@ -510,15 +516,21 @@ class MinimaxDQN:
         if self.target_updates == 0:
             self.target_update()  # the first targets: the untrained network's, over the warm-up data
         for _ in range(s.updates_per_iter):
-            out = self.loss(self.cells if s.regression == "cells" else self.buffer.sample())
-            self.optim.zero_grad()
-            out["loss"].backward()
-            nn.utils.clip_grad_norm_(self.loss.value_network_params.values(True, True), s.grad_clip)
-            self.optim.step()
-            self.grad_steps += 1
-            self.last_loss = float(out["loss"].detach())
+            self.gradient_step(self.cells if s.regression == "cells" else self.buffer.sample())
             if self.grad_steps % s.target_every == 0:
                 self.target_update()
+
+    def gradient_step(self, batch: TensorDict) -> float:
+        """One clipped Adam step of the regression on ``batch`` (cell means or sampled
+        transitions, see :meth:`MinimaxQLoss.forward`); returns its loss."""
+        out = self.loss(batch)
+        self.optim.zero_grad()
+        out["loss"].backward()
+        nn.utils.clip_grad_norm_(self.loss.value_network_params.values(True, True), self.settings.grad_clip)
+        self.optim.step()
+        self.grad_steps += 1
+        self.last_loss = float(out["loss"].detach())
+        return self.last_loss
 
     # -- checkpoints -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
