@@ -12,6 +12,7 @@ and draws NashConv / J~ against env steps for both learners, log axes, one panel
 
     python benchmarks/bench_model_based.py             # everything, about 6 minutes on 2 cores
     python benchmarks/bench_model_based.py --quick     # lam_a = 0.4 only, 3 seeds, Nash-Q to 1e8
+    python benchmarks/bench_model_based.py --nash-q-algorithm variance_reduced   # against Nash-Q's default
 """
 
 from __future__ import annotations
@@ -82,11 +83,10 @@ def model_based_curve(game, value, seed, max_steps):
     return curve, budget_s
 
 
-def nash_q_curve(game, value, max_steps):
-    # online Nash-Q, against which the README's savings were measured (the default for the average
-    # objective is now variance_reduced: not re-run here)
+def nash_q_curve(game, value, max_steps, algorithm="online"):
+    # online by default: the README's first sample ratios were measured against it
     learner = NashQ(SchedulingGameEnv(game, seed=1), defaults(NashQSettings, "nash_q", steps=max_steps,
-                                                              algorithm="online"))
+                                                              algorithm=algorithm))
     marks = sorted({int(m) for m in np.geomspace(1e6, max_steps, 16)} | {max_steps})
     curve, train_s = [], 0.0
     for mark in marks:
@@ -112,6 +112,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=None, help="model-based seeds per game (default 6, quick 3)")
     ap.add_argument("--out", default=str(Path(__file__).with_name("model_based_vs_nash_q.png")))
+    ap.add_argument("--nash-q-algorithm", default="online", choices=("online", "variance_reduced"),
+                    help="the Nash-Q compared against (default online, as the README's first table was measured)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     games = {k: v for k, v in GAMES.items() if not args.quick or k == "paper, lam_a = 0.4"}
@@ -119,7 +121,7 @@ def main() -> None:
     mb_max, nq_max = 4 * BUDGET, (10**8 if args.quick else 3 * 10**8)
 
     print(f"model_based: defaults, seeds 0..{seeds - 1}, NashConv judged after every solve, up to {mb_max:.0e} steps;"
-          f" nash_q: defaults, seed 0, up to {nq_max:.0e} steps (2 cores)\n")
+          f" nash_q ({args.nash_q_algorithm}): defaults, seed 0, up to {nq_max:.0e} steps (2 cores)\n")
     header = (f"{'game':22s} {'J~':>9s} | {'MB NashConv at 1e6':>22s} {'MB s/1e6':>8s} {'MB steps to 1%':>18s} "
               f"{'MB s to 1%':>10s} | {'NQ steps to 1%':>14s} {'NQ s to 1%':>10s} {'NQ at end':>9s} | {'ratio':>6s}")
     print(header)
@@ -144,7 +146,7 @@ def main() -> None:
             st, nc, _ = zip(*curve)
             ax.plot(st, np.maximum(nc, FLOOR), color="tab:blue", lw=1, alpha=0.6,
                     label="model_based (one line a seed)" if seed == 0 else None)
-        nq, nq_s = nash_q_curve(game, value, nq_max)
+        nq, nq_s = nash_q_curve(game, value, nq_max, args.nash_q_algorithm)
         st, nc, _ = zip(*nq)
         ax.plot(st, np.maximum(nc, FLOOR), color="tab:red", lw=2, label="nash_q")
         ax.axhline(TARGET, color="k", ls=":", lw=1)
