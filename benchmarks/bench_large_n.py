@@ -29,6 +29,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
 
+from dosrl.checkpoint import atomic_write_json  # noqa: E402
 from dosrl.config import conf_dir  # noqa: E402
 from dosrl.envs import SchedulingGameEnv  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
@@ -87,6 +88,9 @@ def main() -> None:
                     help="also the small-N check: the paper game, N = 50, lam_a in 0.35, 0.6, 0.9, each learner with "
                          "its default budget (Nash-Q 3e8 steps, minimax-DQN 160 s), target NashConv <= 1%%")
     ap.add_argument("--out", default="benchmarks/large_n", help="writes OUT.json and OUT.png")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the other learners' results already in OUT.json (same draw and budget), so that "
+                         "the learners can be run one at a time into one table and figure")
     args = ap.parse_args()
     changes = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     torch.set_num_threads(2)
@@ -95,6 +99,14 @@ def main() -> None:
     learners = args.learners.split(",")
     marks = (args.budget / 4, args.budget / 2, args.budget)
     rows = []
+    out = Path(args.out)
+    kept = {}  # index -> the other learners' results of an earlier run (--merge)
+    if args.merge and out.with_suffix(".json").exists():
+        prior = json.loads(out.with_suffix(".json").read_text())
+        if (prior["seed"], prior["budget"], prior["changes"]) != (args.seed, args.budget, changes):
+            sys.exit(f"--merge: {out.with_suffix('.json')} is of seed {prior['seed']}, budget {prior['budget']}, "
+                     f"changes {prior['changes']}; this run is of seed {args.seed}, budget {args.budget}, changes {changes}")
+        kept = {r["index"]: {k: v for k, v in r.items() if k in LEARNERS and k not in learners} for r in prior["rows"]}
     print(f"settings changed: {changes}" if changes else "default settings")
     print(f"family seed {args.seed}; NashConv / J~ at {', '.join(f'{m:.0f}' for m in marks)} s of training; "
           f"target {TARGET:.0%}")
@@ -111,12 +123,14 @@ def main() -> None:
             trail = ", ".join(f"{100 * at(res, m):.2f}%" for m in marks)
             print(f"    {name:12s} {trail}  ({res['env_steps']:.3g} env steps)"
                   f"{'' if res['nash_conv'][-1] <= TARGET else '  <- missed'}", flush=True)
+        row.update(kept.get(i, {}))
         rows.append(row)
-        # after every game, so that a run cut short keeps what it measured
-        out = Path(args.out)
+        # after every game, so that a run cut short keeps what it measured (rows not run yet keep theirs)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps({"seed": args.seed, "budget": args.budget, "changes": changes,
-                                                        "rows": rows}, indent=1))
+        done = {r["index"] for r in rows}
+        rest = [r for r in prior["rows"] if r["index"] not in done] if kept else []
+        atomic_write_json(out.with_suffix(".json"), {"seed": args.seed, "budget": args.budget, "changes": changes,
+                                                     "rows": sorted(rows + rest, key=lambda r: r["index"])})
     print("\n| game | n_x | N | threshold | " + " | ".join(f"{n} at {', '.join(f'{m:.0f}' for m in marks)} s"
                                                         for n in learners) + " |")
     print("|---|---|---|---|" + "---|" * len(learners))
@@ -127,7 +141,8 @@ def main() -> None:
         missed = [r["index"] for r in rows if r[n]["nash_conv"][-1] > TARGET]
         print(f"{n}: {len(rows) - len(missed)} of {len(rows)} games at <= {TARGET:.0%} after {args.budget:.0f} s"
               + (f"; missed on games {missed}" if missed else ""))
-    plot(rows, learners, out.with_suffix(".png"), args.seed)
+    plotted = [n for n in LEARNERS if all(n in r for r in rows)]
+    plot(rows, plotted, out.with_suffix(".png"), args.seed)
     if args.paper:
         paper_check(learners, args.learner_seed)
 
