@@ -100,13 +100,14 @@ def main() -> None:
     marks = (args.budget / 4, args.budget / 2, args.budget)
     rows = []
     out = Path(args.out)
-    kept = {}  # index -> the other learners' results of an earlier run (--merge)
+    prior_rows = []  # an earlier run's rows, whose other learners' results are kept (--merge)
     if args.merge and out.with_suffix(".json").exists():
         prior = json.loads(out.with_suffix(".json").read_text())
         if (prior["seed"], prior["budget"], prior["changes"]) != (args.seed, args.budget, changes):
             sys.exit(f"--merge: {out.with_suffix('.json')} is of seed {prior['seed']}, budget {prior['budget']}, "
                      f"changes {prior['changes']}; this run is of seed {args.seed}, budget {args.budget}, changes {changes}")
-        kept = {r["index"]: {k: v for k, v in r.items() if k in LEARNERS and k not in learners} for r in prior["rows"]}
+        prior_rows = prior["rows"]
+    kept = {r["index"]: {k: v for k, v in r.items() if k in LEARNERS and k not in learners} for r in prior_rows}
     print(f"settings changed: {changes}" if changes else "default settings")
     print(f"family seed {args.seed}; NashConv / J~ at {', '.join(f'{m:.0f}' for m in marks)} s of training; "
           f"target {TARGET:.0%}")
@@ -128,7 +129,7 @@ def main() -> None:
         # after every game, so that a run cut short keeps what it measured (rows not run yet keep theirs)
         out.parent.mkdir(parents=True, exist_ok=True)
         done = {r["index"] for r in rows}
-        rest = [r for r in prior["rows"] if r["index"] not in done] if kept else []
+        rest = [r for r in prior_rows if r["index"] not in done]
         atomic_write_json(out.with_suffix(".json"), {"seed": args.seed, "budget": args.budget, "changes": changes,
                                                      "rows": sorted(rows + rest, key=lambda r: r["index"])})
     print("\n| game | n_x | N | threshold | " + " | ".join(f"{n} at {', '.join(f'{m:.0f}' for m in marks)} s"

@@ -37,13 +37,11 @@ def game_at(lam_a):
         return build_model([f"game.lam_a={lam_a}"])[1]
 
 
-ALGORITHM = "auto"
-
-
-def default_settings(**kw):
-    """The settings of conf/solver/nash_q.yaml (the command line's defaults), with changes."""
+def default_settings(algorithm: str = "auto", **kw):
+    """The settings of conf/solver/nash_q.yaml (the command line's defaults), with ``algorithm``
+    and other changes."""
     cfg = dict(OmegaConf.load(conf_dir() / "solver" / "nash_q.yaml"))
-    cfg.update({"algorithm": ALGORITHM, **kw})
+    cfg.update({"algorithm": algorithm, **kw})
     return NashQSettings.from_config(cfg)
 
 
@@ -52,12 +50,10 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--algorithm", default="auto", choices=["auto", "variance_reduced", "online"])
     args = ap.parse_args()
-    global ALGORITHM
-    ALGORITHM = args.algorithm
     torch.set_num_threads(2)
 
     g = game_at(0.5)
-    learner = NashQ(SchedulingGameEnv(g), default_settings())
+    learner = NashQ(SchedulingGameEnv(g), default_settings(args.algorithm))
     for _ in range(20):
         learner.update()
     t = time.perf_counter()
@@ -75,8 +71,8 @@ def main() -> None:
     checkpoints = [10**7, 3 * 10**7, 10**8, 3 * 10**8] if not args.quick else [10**7, 3 * 10**7, 10**8]
     for objective in ("average", "discounted", "discounted_plain"):
         # variance_reduced learns the average cost only: the discounted objectives are online's
-        algorithm = ALGORITHM if objective == "average" else "auto"
-        learner = NashQ(SchedulingGameEnv(g), default_settings(objective=objective, eta=1 - 1e-8, algorithm=algorithm))
+        algorithm = args.algorithm if objective == "average" else "auto"
+        learner = NashQ(SchedulingGameEnv(g), default_settings(algorithm, objective=objective, eta=1 - 1e-8))
         row = []
         for c in checkpoints:
             while learner.env_steps < c:
@@ -86,13 +82,13 @@ def main() -> None:
               + f"   value estimate {learner.value_estimate:.2f}")
 
     lams = [0.4, 0.6] if args.quick else list(np.round(np.arange(0.35, 0.901, 0.05), 2))
-    print("\ndefault run at each lam_a (budget %d env steps):" % default_settings().steps)
+    print("\ndefault run at each lam_a (budget %d env steps):" % default_settings(args.algorithm).steps)
     print("  lam_a  NashConv/J~  thres_c (exact)  thres_a (exact)  p_attack  time")
     ok = True
     for lam in lams:
         g = game_at(lam)
         ex = solve(g)
-        s = default_settings()
+        s = default_settings(args.algorithm)
         t = time.perf_counter()
         learner = NashQ(SchedulingGameEnv(g), s)
         while learner.env_steps < s.steps:
