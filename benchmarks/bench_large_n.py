@@ -11,6 +11,9 @@ NashConv against training time for every game (log scale).
     python benchmarks/bench_large_n.py                                # held-out draw, 600 s (~2.7 h)
     python benchmarks/bench_large_n.py --budget 120 --games 0,3       # a shorter look
     python benchmarks/bench_large_n.py --seed 0 --learners nash_q     # the development draw
+    python benchmarks/bench_large_n.py --seed 0 --games 0,5,7 --budget 150 --points 6 \
+        --learners minimax_dqn --exact-level --out /tmp/exact_level      # probe: minimax-DQN given the exact level
+    python benchmarks/bench_large_n.py --games none --paper --learners minimax_dqn --learner-seed 3   # small N only
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from dosrl.solvers.nash_q import NashQ, NashQSettings  # noqa: E402
 
 LEARNERS = {"nash_q": (NashQ, NashQSettings), "minimax_dqn": (MinimaxDQN, DQNSettings)}
 TARGET = 0.02
+DEFAULT_OUT = "benchmarks/large_n"  # the defaults' results, which the README quotes
 
 
 def default_settings(name: str, seed: int, changes: dict | None = None):
@@ -50,10 +54,17 @@ def default_settings(name: str, seed: int, changes: dict | None = None):
     return LEARNERS[name][1].from_config(cfg)
 
 
-def run(name: str, game, value: float, budget: float, points: int, seed: int, changes: dict | None = None) -> dict:
-    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times."""
+def run(name: str, game, value: float, budget: float, points: int, seed: int, changes: dict | None = None,
+        exact_level: bool = False) -> dict:
+    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times.
+    ``exact_level`` (an oracle probe, minimax-DQN only) hands the learner the exact ``J~`` as
+    its level ``rho`` in place of its estimate."""
     cls, _ = LEARNERS[name]
     learner = cls(SchedulingGameEnv(game, seed=seed + 1), default_settings(name, seed, changes))
+    if exact_level:
+        if name != "minimax_dqn":
+            raise ValueError(f"exact_level is a probe of minimax_dqn's level, not of {name}")
+        learner.estimate_rho = lambda data: value
     times, rel = [], []
     trained = 0.0
     for k in range(1, points + 1):
@@ -77,7 +88,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
     ap.add_argument("--count", type=int, default=8)
-    ap.add_argument("--games", default=None, help="comma-separated indices of the draw to run (default: all)")
+    ap.add_argument("--games", default=None,
+                    help="comma-separated indices of the draw to run (default: all; none: only the --paper check)")
     ap.add_argument("--learners", default="minimax_dqn,nash_q")
     ap.add_argument("--budget", type=float, default=600.0, help="seconds of training per learner and game")
     ap.add_argument("--points", type=int, default=12, help="evaluations per run (the marks 1/4, 1/2, 1 among them)")
@@ -87,12 +99,28 @@ def main() -> None:
     ap.add_argument("--paper", action="store_true",
                     help="also the small-N check: the paper game, N = 50, lam_a in 0.35, 0.6, 0.9, each learner with "
                          "its default budget (Nash-Q 3e8 steps, minimax-DQN 160 s), target NashConv <= 1%%")
-    ap.add_argument("--out", default="benchmarks/large_n", help="writes OUT.json and OUT.png")
+    ap.add_argument("--exact-level", action="store_true",
+                    help="an oracle probe: minimax-DQN's level rho is the exact J~ instead of its estimate "
+                         "(how much of its error the level is)")
+    ap.add_argument("--out", default=DEFAULT_OUT, help="writes OUT.json and OUT.png")
     ap.add_argument("--merge", action="store_true",
                     help="keep the other learners' results already in OUT.json (same draw and budget), so that "
                          "the learners can be run one at a time into one table and figure")
     args = ap.parse_args()
     changes = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    if args.exact_level:  # recorded with the changes: --merge keeps probes and real runs apart
+        changes["exact_level"] = True
+    if args.games == "none":  # the small-N check alone
+        if not args.paper or changes:
+            ap.error("--games none runs only the small-N check: give it with --paper and without --set or --exact-level")
+        torch.set_num_threads(2)
+        paper_check(args.learners.split(","), args.learner_seed)
+        return
+    if args.exact_level and args.learners != "minimax_dqn":
+        ap.error("--exact-level probes minimax-DQN's level: give it with --learners minimax_dqn")
+    if changes and args.out == DEFAULT_OUT:
+        ap.error(f"--set and --exact-level runs are ablations: write them elsewhere with --out PATH, not over the "
+                 f"defaults' results in {DEFAULT_OUT}.json")
     torch.set_num_threads(2)
     family = draw_family(args.seed, args.count)
     chosen = range(len(family)) if args.games is None else [int(i) for i in args.games.split(",")]
@@ -119,7 +147,7 @@ def main() -> None:
         for name in learners:
             own = {f.name for f in dataclasses.fields(LEARNERS[name][1])}
             res = run(name, g.game, g.solution.value, args.budget, args.points, args.learner_seed,
-                      {k: v for k, v in changes.items() if k in own})
+                      {k: v for k, v in changes.items() if k in own}, exact_level=args.exact_level)
             row[name] = res
             trail = ", ".join(f"{100 * at(res, m):.2f}%" for m in marks)
             print(f"    {name:12s} {trail}  ({res['env_steps']:.3g} env steps)"
