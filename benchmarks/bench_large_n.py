@@ -54,17 +54,23 @@ def default_settings(name: str, seed: int, changes: dict | None = None):
     return LEARNERS[name][1].from_config(cfg)
 
 
+def build(name: str, game, seed: int, changes: dict | None = None, exact_level: float | None = None):
+    """The learner on ``game`` at ``default_settings``; ``exact_level`` (an oracle probe,
+    minimax-DQN only): the level ``rho`` it uses in place of its own estimate."""
+    learner = LEARNERS[name][0](SchedulingGameEnv(game, seed=seed + 1), default_settings(name, seed, changes))
+    if exact_level is not None:
+        if name != "minimax_dqn":
+            raise ValueError(f"exact_level is a probe of minimax_dqn's level, not of {name}")
+        learner.estimate_rho = lambda data: exact_level
+    return learner
+
+
 def run(name: str, game, value: float, budget: float, points: int, seed: int, changes: dict | None = None,
         exact_level: bool = False) -> dict:
     """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times.
     ``exact_level`` (an oracle probe, minimax-DQN only) hands the learner the exact ``J~`` as
     its level ``rho`` in place of its estimate."""
-    cls, _ = LEARNERS[name]
-    learner = cls(SchedulingGameEnv(game, seed=seed + 1), default_settings(name, seed, changes))
-    if exact_level:
-        if name != "minimax_dqn":
-            raise ValueError(f"exact_level is a probe of minimax_dqn's level, not of {name}")
-        learner.estimate_rho = lambda data: value
+    learner = build(name, game, seed, changes, value if exact_level else None)
     times, rel = [], []
     trained = 0.0
     for k in range(1, points + 1):
@@ -110,14 +116,14 @@ def main() -> None:
     changes = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     if args.exact_level:  # recorded with the changes: --merge keeps probes and real runs apart
         changes["exact_level"] = True
-    if args.games == "none":  # the small-N check alone
-        if not args.paper or changes:
-            ap.error("--games none runs only the small-N check: give it with --paper and without --set or --exact-level")
-        torch.set_num_threads(2)
-        paper_check(args.learners.split(","), args.learner_seed)
-        return
     if args.exact_level and args.learners != "minimax_dqn":
         ap.error("--exact-level probes minimax-DQN's level: give it with --learners minimax_dqn")
+    if args.games == "none":  # the small-N check alone
+        if not args.paper or args.set:
+            ap.error("--games none runs only the small-N check: give it with --paper and without --set")
+        torch.set_num_threads(2)
+        paper_check(args.learners.split(","), args.learner_seed, args.exact_level)
+        return
     if changes and args.out == DEFAULT_OUT:
         ap.error(f"--set and --exact-level runs are ablations: write them elsewhere with --out PATH, not over the "
                  f"defaults' results in {DEFAULT_OUT}.json")
@@ -173,23 +179,24 @@ def main() -> None:
     plotted = [n for n in LEARNERS if all(n in r for r in rows)]
     plot(rows, plotted, out.with_suffix(".png"), args.seed)
     if args.paper:
-        paper_check(learners, args.learner_seed)
+        paper_check(learners, args.learner_seed, args.exact_level)
 
 
-def paper_check(learners, seed: int) -> None:
-    """The small-N results the large-N defaults must keep: NashConv <= 1% on the paper game."""
+def paper_check(learners, seed: int, exact_level: bool = False) -> None:
+    """The small-N results the large-N defaults must keep: NashConv <= 1% on the paper game
+    (``exact_level``: the probe of :func:`build`)."""
     from dosrl.config import build_model
     from dosrl.solvers.exact import solve
 
-    print("\nsmall N: the paper game, N = 50, default settings and budgets; NashConv / J~ (target 1%)")
+    print("\nsmall N: the paper game, N = 50, default settings and budgets; NashConv / J~ (target 1%)"
+          + ("; probe: the exact level" if exact_level else ""))
     for lam_a in (0.35, 0.6, 0.9):
         game = build_model([f"game.lam_a={lam_a}"], warn=False)[1]
         value = solve(game).value
         for name in learners:
-            settings = default_settings(name, seed)
             budget_steps = LEARNERS[name][1]().steps  # the learner's own default budget
             limit = yaml.safe_load((conf_dir() / "solver" / f"{name}.yaml").read_text()).get("time_limit")
-            learner = LEARNERS[name][0](SchedulingGameEnv(game, seed=seed + 1), settings)
+            learner = build(name, game, seed, exact_level=value if exact_level else None)
             t0 = time.perf_counter()
             while learner.env_steps < budget_steps and (limit is None or time.perf_counter() - t0 < limit):
                 learner.update()
