@@ -425,9 +425,9 @@ class MinimaxDQN:
         if self.level.ready:
             return float(self.level.level)
         m, n = self.shape
-        at0 = data["tau"] == 0
-        cell = (data["a_c"] * n + data["a_a"])[at0]
-        y1 = (data["cost"] + self.eta * self.Vt[data["tau_next"]])[at0]
+        at0 = (data["tau"] == 0).nonzero(as_tuple=True)  # select first: a few % of the buffer
+        cell = data["a_c"][at0] * n + data["a_a"][at0]
+        y1 = data["cost"][at0] + self.eta * self.Vt[data["tau_next"][at0]]
         cnt = torch.bincount(cell, minlength=m * n).double()
         tot = torch.zeros(m * n, dtype=torch.float64, device=self.device).index_add_(0, cell, y1)
         prior = (self.Qt[0] + self.Vt[0]).reshape(-1)  # what Q'(0, a) says E[c + eta V'] is
