@@ -118,16 +118,15 @@ def main() -> None:
         changes["exact_level"] = True
     if args.exact_level and args.learners != "minimax_dqn":
         ap.error("--exact-level probes minimax-DQN's level: give it with --learners minimax_dqn")
+    torch.set_num_threads(2)
     if args.games == "none":  # the small-N check alone
         if not args.paper or args.set:
             ap.error("--games none runs only the small-N check: give it with --paper and without --set")
-        torch.set_num_threads(2)
         paper_check(args.learners.split(","), args.learner_seed, args.exact_level)
         return
     if changes and args.out == DEFAULT_OUT:
         ap.error(f"--set and --exact-level runs are ablations: write them elsewhere with --out PATH, not over the "
                  f"defaults' results in {DEFAULT_OUT}.json")
-    torch.set_num_threads(2)
     family = draw_family(args.seed, args.count)
     chosen = range(len(family)) if args.games is None else [int(i) for i in args.games.split(",")]
     learners = args.learners.split(",")

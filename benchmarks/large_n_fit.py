@@ -2,7 +2,7 @@
 (issue 11): the learner's own regression, given the exact ``Q*`` as its targets.
 
 For each game of a family draw this builds :class:`~dosrl.solvers.minimax_dqn.MinimaxDQN` at its
-default settings (``bench_large_n.default_settings``, plus ``--set`` changes), hands it the exact stage matrices ``Q*`` (eq. policy,
+default settings (``bench_large_n.build``, plus ``--set`` changes), hands it the exact stage matrices ``Q*`` (eq. policy,
 ``G.shapley`` of the exact relative values, ``V(0) = J~`` as the learner's RVI form has it) as the
 cell-mean targets of every holding time, with equal weights, fits its target normalisation to
 them as a target update does, and takes ``--steps`` of its own clipped Adam gradient steps
@@ -32,20 +32,18 @@ import yaml
 from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_large_n import default_settings  # noqa: E402
+from bench_large_n import build  # noqa: E402
 from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
 
 from dosrl import matrix_game  # noqa: E402
 from dosrl.checkpoint import atomic_write_json  # noqa: E402
-from dosrl.envs import SchedulingGameEnv  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
-from dosrl.solvers.minimax_dqn import MinimaxDQN  # noqa: E402
 
 
 def fit(family_game, seed: int, steps: int, points: int, changes: dict) -> dict:
     """Fit the learner's network to the exact ``Q*``; NashConv / ``J~`` at ``points`` even steps."""
     game, sol = family_game.game, family_game.solution
-    learner = MinimaxDQN(SchedulingGameEnv(game, seed=seed), default_settings("minimax_dqn", seed, changes))
+    learner = build("minimax_dqn", game, seed, changes)
     m, n = learner.shape
     Q = torch.from_numpy(game.shapley(sol.relative_values, 1.0)).reshape(game.N, m * n)
     tau = torch.arange(game.N)
