@@ -18,6 +18,7 @@ players are forced to their last action (the paper's ``(1, 1)``, eq. prob_Q) unl
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -233,30 +234,6 @@ def fingerprint_diff(saved: dict, here: dict) -> list[str]:
     return diff
 
 
-def _vector(name, value, length=None) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a list of numbers, got {value!r}") from None
-    if length is not None and arr.size != length:
-        raise ConfigError(f"{name} must have {length} entries (one per action), got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be finite numbers")
-    if np.any(arr < 0):
-        raise ConfigError(f"{name} must be non-negative (allowed: >= 0), got {arr.tolist()}")
-    return arr
-
-
-def _check_prob(name: str, v: float) -> float:
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a probability in [0, 1], got {v!r}") from None
-    if not (0.0 <= v <= 1.0):
-        raise ConfigError(f"{name} = {v} is outside the allowed range [0, 1]")
-    return v
-
-
 def guaranteed_success(success: np.ndarray) -> float:
     """``max_x min_j x' success[:, j]``: the arrival probability the controller can guarantee
     when it always transmits its best way and the attacker always jams its best way."""
@@ -269,7 +246,7 @@ def guaranteed_success(success: np.ndarray) -> float:
 
 def _powers(name: str, value) -> np.ndarray:
     """A power list of an SINR game: >= 2 entries, the first 0 (idle), strictly increasing."""
-    arr = _vector(name, value)
+    arr = checks.vector(name, value, low=0.0)
     if arr.size < 2 or arr[0] != 0.0 or np.any(np.diff(arr) <= 0):
         raise ConfigError(f"{name} must list at least 2 powers, the first 0 (idle) and strictly increasing "
                           f"(allowed: 0 = p_0 < p_1 < ...), got {arr.tolist()}")
@@ -307,7 +284,7 @@ def make_game(
     force_last: bool = True,
     objective: str = "average",
     eta: float = 1.0 - 1e-8,
-    horizon: int | None = None,
+    horizon: int = 1000,
     warn: bool = True,
     tx_power=None,
     jam_power=None,
@@ -326,20 +303,14 @@ def make_game(
     c_a``. Raises ``ValueError`` naming the field for every bad input; warns when condition (20)
     fails (the untruncated game is then unbounded and the truncated value depends on ``N``).
     """
-    if isinstance(N, bool) or not isinstance(N, (int, np.integer)) and not (isinstance(N, float) and N.is_integer()):
-        raise ConfigError(f"game.N must be an integer >= 2, got {N!r}")
-    N = int(N)
-    if N < 2:
-        raise ConfigError(f"game.N = {N} is too small (allowed: N >= 2)")
-    if objective not in OBJECTIVES:
-        raise ConfigError(f"game.objective = {objective!r} is not one of {list(OBJECTIVES)}")
-    eta = float(eta)
-    if objective == "discounted" and not (0.0 < eta < 1.0):
-        raise ConfigError(f"game.eta = {eta} is outside the allowed range (0, 1) for objective=discounted")
+    N = checks.integer("game.N", N, 2)
+    checks.choice("game.objective", objective, OBJECTIVES)
+    if objective == "discounted":
+        eta = checks.number("game.eta", eta, 0.0, 1.0, low_open=True, high_open=True)
+    else:  # unused, but kept in the fingerprint
+        eta = checks.number("game.eta", eta)
     if objective == "finite":
-        if horizon is None or isinstance(horizon, bool) or int(horizon) != horizon or int(horizon) < 1:
-            raise ConfigError(f"game.horizon must be an integer >= 1 for objective=finite, got {horizon!r}")
-        horizon = int(horizon)
+        horizon = checks.integer("game.horizon", horizon, 1)
 
     powers = None
     if tx_power is not None or jam_power is not None:
@@ -348,41 +319,34 @@ def make_game(
                               "leave game.success, game.cost_controller and game.cost_attacker null")
         tx, jam = _powers("game.tx_power", tx_power), _powers("game.jam_power", jam_power)
         noise = checks.number("game.noise", noise, 0.0, low_open=True, high_open=True)
-        if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) or bits < 1:
-            raise ConfigError(f"game.bits must be a positive integer (the packet length), got {bits!r}")
+        bits = checks.integer("game.bits", bits, 1)
         tx_price = checks.number("game.tx_price", tx_price, 0.0)
         jam_price = checks.number("game.jam_price", jam_price, 0.0)
-        success = sinr_success(tx, jam, noise, int(bits))
+        success = sinr_success(tx, jam, noise, bits)
         cost_controller, cost_attacker = tx_price * tx, jam_price * jam
         powers = (tuple(tx.tolist()), tuple(jam.tolist()))
     if success is None:
-        lam = _check_prob("game.lam", lam)
-        lam_a = _check_prob("game.lam_a", lam_a)
+        lam = checks.probability("game.lam", lam)
+        lam_a = checks.probability("game.lam_a", lam_a)
         if lam_a >= lam:
             raise ConfigError(
                 f"game.lam_a = {lam_a} must be smaller than game.lam = {lam} (an attack lowers the success rate)"
             )
         success = np.array([[0.0, 0.0], [lam, lam_a]])
     else:
-        try:
-            success = np.array(success, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ConfigError(f"game.success must be a matrix of probabilities, got {success!r}") from None
-        if success.ndim != 2 or min(success.shape) < 1:
-            raise ConfigError(f"game.success must be a matrix (controller actions x attacker actions), got shape {success.shape}")
-        if not np.all(np.isfinite(success)) or success.min() < 0 or success.max() > 1:
-            raise ConfigError(f"game.success has entries outside the allowed range [0, 1]: {success.tolist()}")
+        success = checks.matrix("game.success", success, 0.0, 1.0, what="controller actions x attacker actions")
     m, n = success.shape
     if cost_controller is None:
         if m != 2:
             raise ConfigError(f"game.cost_controller is needed for a game with {m} controller actions")
-        cost_controller = [0.0, float(_vector("game.c_s", c_s, 1)[0])]
+        cost_controller = [0.0, checks.number("game.c_s", c_s, 0.0, math.inf, high_open=True)]
     if cost_attacker is None:
         if n != 2:
             raise ConfigError(f"game.cost_attacker is needed for a game with {n} attacker actions")
-        cost_attacker = [0.0, float(_vector("game.c_a", c_a, 1)[0])]
-    cost_controller = _vector("game.cost_controller", cost_controller, m)
-    cost_attacker = _vector("game.cost_attacker", cost_attacker, n)
+        cost_attacker = [0.0, checks.number("game.c_a", c_a, 0.0, math.inf, high_open=True)]
+    per_action = "entries (one per action)"
+    cost_controller = checks.vector("game.cost_controller", cost_controller, m, 0.0, what=per_action)
+    cost_attacker = checks.vector("game.cost_attacker", cost_attacker, n, 0.0, what=per_action)
 
     state_cost = cost_table(system, N)[:N]
 
@@ -421,27 +385,7 @@ def make_game(
 
 
 def game_from_config(game_cfg, system: LinearSystem, warn: bool = True) -> SchedulingGame:
-    """Build the game from the ``game`` config group (keys as in ``conf/game/paper.yaml``)."""
-    g = dict(game_cfg)
-    return make_game(
-        system,
-        N=g.get("N", 50),
-        lam=g.get("lam", 0.95),
-        lam_a=g.get("lam_a", 0.4),
-        c_s=g.get("c_s", 2000.0),
-        c_a=g.get("c_a", 2000.0),
-        success=g.get("success"),
-        cost_controller=g.get("cost_controller"),
-        cost_attacker=g.get("cost_attacker"),
-        force_last=g.get("force_last", True),
-        objective=g.get("objective", "average"),
-        eta=g.get("eta", 1.0 - 1e-8),
-        horizon=g.get("horizon"),
-        warn=warn,
-        tx_power=g.get("tx_power"),
-        jam_power=g.get("jam_power"),
-        noise=g.get("noise"),
-        bits=g.get("bits"),
-        tx_price=g.get("tx_price", 0.0),
-        jam_price=g.get("jam_price", 0.0),
-    )
+    """Build the game from the ``game`` config group (keys as in ``conf/game/paper.yaml``, which
+    holds the defaults: a key left out takes :func:`make_game`'s default, the same value)."""
+    return make_game(system, warn=warn, **checks.arguments("game", make_game, game_cfg, skip=("system", "warn")))
+

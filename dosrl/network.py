@@ -361,8 +361,7 @@ def network_from_config(game_cfg, system_cfg: dict, warn: bool = True) -> Networ
         # a dict's errors name game.plants[k].<key>; a null entry is the top-level system itself
         prefix = "system." if entry is None else f"game.plants[{k}]."
         plants.append(make_system(*(spec.get(x) for x in ("A", "B", "C", "Q", "R", "W", "U")), prefix=prefix))
-    return make_network_game(plants, N=g.get("N", 30), lam=g.get("lam", 0.95), lam_a=g.get("lam_a", 0.4),
-                             c_s=g.get("c_s", 2000.0), c_a=g.get("c_a", 2000.0), max_tx=g.get("max_tx", 1),
-                             max_jam=g.get("max_jam", 1), objective=g.get("objective", "average"),
-                             eta=g.get("eta", 1.0 - 1e-8), warn=warn)
+    # every other key is an argument of make_network_game (its defaults are network.yaml's)
+    kwargs = checks.arguments("game", make_network_game, g, skip=("plants", "warn"))
+    return make_network_game(plants, warn=warn, **kwargs)
 

@@ -14,3 +14,10 @@ force_last: true   # the paper's forced (nu, a) = (1, 1) at N-1 (eq. prob_Q)
 success: null
 cost_controller: null
 cost_attacker: null
+# A power game (conf/game/sinr.yaml): lists of powers, the first 0; null -> no power game.
+tx_power: null
+jam_power: null
+noise: null        # sigma^2 > 0 (power game)
+bits: null         # packet length >= 1 (power game)
+tx_price: 0.0      # cost per unit of transmission power
+jam_price: 0.0     # cost per unit of jamming power
