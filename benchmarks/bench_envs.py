@@ -10,6 +10,7 @@ evaluation of one policy pair costs well under a second. Also prints the TorchRL
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -24,6 +25,7 @@ from dosrl.system import make_system
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help; no options
     torch.set_num_threads(2)
     paper = make_system([[1.2, 1], [0, 1]], [[1], [2]], [[1, 1]], np.eye(2), [[1]], np.eye(2), [[1]])
     g = make_game(paper, N=50, lam_a=0.6)

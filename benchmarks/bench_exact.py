@@ -9,6 +9,7 @@ lam_a = 0.30..0.90 <= 0.2 s, N = 10,000 on a marginally stable plant <= 1 s, and
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
 import warnings
@@ -32,6 +33,7 @@ def best_of(fn, repeats):
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help; no options
     torch.set_num_threads(2)
     paper = make_system([[1.2, 1], [0, 1]], [[1], [2]], [[1, 1]], np.eye(2), [[1]], np.eye(2), [[1]])
     lams = np.round(np.arange(0.30, 0.901, 0.05), 2)

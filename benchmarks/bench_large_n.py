@@ -6,9 +6,9 @@ threshold, and the NashConv of the pair each learner returns, as a fraction of t
 learners run with their default settings (``conf/solver/<name>.yaml``) under
 ``solver.time_limit = budget``, as ``python -m dosrl <game overrides> solver=<name>
 solver.time_limit=600`` runs them; evaluation time is not counted as training. Also a PNG of
-NashConv against training time for every game (log scale).
+NashConv against training time for every game (log scale), with ``--out``.
 
-    python benchmarks/bench_large_n.py                                # held-out draw, 600 s (~2.7 h)
+    python benchmarks/bench_large_n.py --out benchmarks/results/large_n   # held-out draw, 600 s (~2.7 h)
     python benchmarks/bench_large_n.py --budget 120 --games 0,3       # a shorter look
     python benchmarks/bench_large_n.py --seed 0 --learners nash_q     # the development draw
     python benchmarks/bench_large_n.py --seed 0 --games 0,5,7 --budget 150 --points 6 \
@@ -29,10 +29,11 @@ import numpy as np
 import torch
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
+if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dosrl.checkpoint import atomic_write_json  # noqa: E402
+from benchmarks._results import RESULTS, merged_stamps, write_json  # noqa: E402
+from benchmarks.large_n_family import draw_arguments, draw_family  # noqa: E402
 from dosrl.config import conf_dir  # noqa: E402
 from dosrl.envs import SchedulingGameEnv  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
@@ -41,7 +42,7 @@ from dosrl.solvers.nash_q import NashQ, NashQSettings  # noqa: E402
 
 LEARNERS = {"nash_q": (NashQ, NashQSettings), "minimax_dqn": (MinimaxDQN, DQNSettings)}
 TARGET = 0.02
-DEFAULT_OUT = "benchmarks/large_n"  # the defaults' results, which the README quotes
+PUBLISHED = RESULTS / "large_n"  # the defaults' results, which the README quotes (.json, .png)
 
 
 def default_settings(name: str, seed: int, changes: dict | None = None):
@@ -91,9 +92,7 @@ def at(result: dict, t: float) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
-    ap.add_argument("--count", type=int, default=8)
+    ap = draw_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--games", default=None,
                     help="comma-separated indices of the draw to run (default: all; none: only the --paper check)")
     ap.add_argument("--learners", default="minimax_dqn,nash_q")
@@ -108,7 +107,9 @@ def main() -> None:
     ap.add_argument("--exact-level", action="store_true",
                     help="an oracle probe: minimax-DQN's level rho is the exact J~ instead of its estimate "
                          "(how much of its error the level is)")
-    ap.add_argument("--out", default=DEFAULT_OUT, help="writes OUT.json and OUT.png")
+    ap.add_argument("--out", default=None,
+                    help="write OUT.json and OUT.png (default: print only; the published results are "
+                         "benchmarks/results/large_n)")
     ap.add_argument("--merge", action="store_true",
                     help="keep the other learners' results already in OUT.json (same draw and budget), so that "
                          "the learners can be run one at a time into one table and figure")
@@ -124,22 +125,26 @@ def main() -> None:
             ap.error("--games none runs only the small-N check: give it with --paper and without --set")
         paper_check(args.learners.split(","), args.learner_seed, args.exact_level)
         return
-    if changes and args.out == DEFAULT_OUT:
+    out = None if args.out is None else Path(args.out)
+    if changes and out is not None and out.resolve().with_suffix("") == PUBLISHED:
         ap.error(f"--set and --exact-level runs are ablations: write them elsewhere with --out PATH, not over the "
-                 f"defaults' results in {DEFAULT_OUT}.json")
+                 f"defaults' results in {PUBLISHED}.json")
+    if args.merge and out is None:
+        ap.error("--merge keeps the other learners' results of OUT.json: give it with --out OUT")
     family = draw_family(args.seed, args.count)
     chosen = range(len(family)) if args.games is None else [int(i) for i in args.games.split(",")]
     learners = args.learners.split(",")
     marks = (args.budget / 4, args.budget / 2, args.budget)
     rows = []
-    out = Path(args.out)
     prior_rows = []  # an earlier run's rows, whose other learners' results are kept (--merge)
+    merged = {}  # and the stamps of the runs they came from
     if args.merge and out.with_suffix(".json").exists():
         prior = json.loads(out.with_suffix(".json").read_text())
         if (prior["seed"], prior["budget"], prior["changes"]) != (args.seed, args.budget, changes):
             sys.exit(f"--merge: {out.with_suffix('.json')} is of seed {prior['seed']}, budget {prior['budget']}, "
                      f"changes {prior['changes']}; this run is of seed {args.seed}, budget {args.budget}, changes {changes}")
         prior_rows = prior["rows"]
+        merged = {"merged_stamps": merged_stamps(prior)}
     kept = {r["index"]: {k: v for k, v in r.items() if k in LEARNERS and k not in learners} for r in prior_rows}
     print(f"settings changed: {changes}" if changes else "default settings")
     print(f"family seed {args.seed}; NashConv / J~ at {', '.join(f'{m:.0f}' for m in marks)} s of training; "
@@ -160,11 +165,11 @@ def main() -> None:
         row.update(kept.get(i, {}))
         rows.append(row)
         # after every game, so that a run cut short keeps what it measured (rows not run yet keep theirs)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        done = {r["index"] for r in rows}
-        rest = [r for r in prior_rows if r["index"] not in done]
-        atomic_write_json(out.with_suffix(".json"), {"seed": args.seed, "budget": args.budget, "changes": changes,
-                                                     "rows": sorted(rows + rest, key=lambda r: r["index"])})
+        if out is not None:
+            done = {r["index"] for r in rows}
+            rest = [r for r in prior_rows if r["index"] not in done]
+            write_json(out.with_suffix(".json"), {"seed": args.seed, "budget": args.budget, "changes": changes,
+                                                  "rows": sorted(rows + rest, key=lambda r: r["index"]), **merged})
     print("\n| game | n_x | N | threshold | " + " | ".join(f"{n} at {', '.join(f'{m:.0f}' for m in marks)} s"
                                                         for n in learners) + " |")
     print("|---|---|---|---|" + "---|" * len(learners))
@@ -175,8 +180,9 @@ def main() -> None:
         missed = [r["index"] for r in rows if r[n]["nash_conv"][-1] > TARGET]
         print(f"{n}: {len(rows) - len(missed)} of {len(rows)} games at <= {TARGET:.0%} after {args.budget:.0f} s"
               + (f"; missed on games {missed}" if missed else ""))
-    plotted = [n for n in LEARNERS if all(n in r for r in rows)]
-    plot(rows, plotted, out.with_suffix(".png"), args.seed)
+    if out is not None:
+        plotted = [n for n in LEARNERS if all(n in r for r in rows)]
+        plot(rows, plotted, out.with_suffix(".png"), args.seed)
     if args.paper:
         paper_check(learners, args.learner_seed, args.exact_level)
 

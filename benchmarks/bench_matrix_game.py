@@ -8,6 +8,7 @@ Targets (issue 12): 3x3 >= 1e6 games/s, 4x4 >= 3e5, up to 16x16 >= 1e4.
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import torch
@@ -27,6 +28,7 @@ def rate(fn, Q, repeats=3) -> float:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help; no options
     torch.set_num_threads(2)
     g = torch.Generator().manual_seed(0)
     print("batched exact solver (simplex) against SciPy HiGHS, random N(0, 1) games, float64:")

@@ -8,9 +8,9 @@ For the paper's game at lam_a = 0.35, 0.4, 0.5, 0.9 and the multi-level game, pr
 * ``solver=nash_q`` with its defaults, one seed: the same steps-to-1%, and the sample ratio;
 
 and draws NashConv / J~ against env steps for both learners, log axes, one panel per game
-(``benchmarks/model_based_vs_nash_q.png``; ``--out`` to change).
+(written with ``--out PATH``; the README's figure is ``benchmarks/results/model_based_vs_nash_q.png``).
 
-    python benchmarks/bench_model_based.py             # everything, about 6 minutes on 2 cores
+    python benchmarks/bench_model_based.py --out benchmarks/results/model_based_vs_nash_q.png   # everything, ~6 min
     python benchmarks/bench_model_based.py --quick     # lam_a = 0.4 only, 3 seeds, Nash-Q to 1e8
     python benchmarks/bench_model_based.py --nash-q-algorithm variance_reduced   # against Nash-Q's default
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
-from pathlib import Path
 
 import matplotlib
 
@@ -111,7 +110,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=None, help="model-based seeds per game (default 6, quick 3)")
-    ap.add_argument("--out", default=str(Path(__file__).with_name("model_based_vs_nash_q.png")))
+    ap.add_argument("--out", default=None, help="write the figure (PNG) here (default: print only)")
     ap.add_argument("--nash-q-algorithm", default="online", choices=("online", "variance_reduced"),
                     help="the Nash-Q compared against (default online, as the README's first table was measured)")
     args = ap.parse_args()
@@ -167,8 +166,9 @@ def main() -> None:
         row[0].set_ylabel("NashConv / J~")
     axes[0][0].legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.out, dpi=110)
-    print(f"\nfigure: {args.out}")
+    if args.out is not None:
+        fig.savefig(args.out, dpi=110)
+        print(f"\nfigure: {args.out}")
     print(f"targets (every seed <= 1% at 1e6 env steps, within 30 s): {'met' if met else 'NOT met (see the table)'}")
     print("ratio: Nash-Q's env steps to stay <= 1% over model_based's median; MB s/1e6: the slowest seed's "
           "training time for the first 1e6 steps; 's to 1%': training seconds (median seed for MB) until NashConv "

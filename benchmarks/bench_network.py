@@ -3,6 +3,7 @@ state spaces where it does not, judged by exact NashConv through the best respon
 
     python benchmarks/bench_network.py             # everything (about an hour on 2 cores)
     python benchmarks/bench_network.py --exact     # the exact solver's timings only (a minute)
+    python benchmarks/bench_network.py --exact --out /tmp/network.json   # ... and the figures as JSON
 
 Prints one table per part; the learners run through the command line (``python -m dosrl``) with
 ``solver.time_limit`` and their default settings, as a user would run them.
@@ -20,8 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dosrl.config import build_model
-from dosrl.solvers.exact import solve_network
+if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._results import write_json  # noqa: E402
+from dosrl.config import build_model  # noqa: E402
+from dosrl.solvers.exact import solve_network  # noqa: E402
 
 
 def plants(K: int) -> str:
@@ -87,13 +92,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--exact", action="store_true", help="only the exact solver's timings")
     ap.add_argument("--seconds", type=float, default=600.0, help="training seconds per learner")
-    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
+    ap.add_argument("--out", "--json", dest="out", type=Path, default=None,
+                    help="also write the figures as JSON here (default: print only)")
     a = ap.parse_args()
     res = exact_part()
     if not a.exact:
         res.update(learner_part(a.seconds))
-    if a.json:
-        a.json.write_text(json.dumps(res, indent=2, default=float))
+    if a.out:
+        write_json(a.out, res)
 
 
 if __name__ == "__main__":

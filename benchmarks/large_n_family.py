@@ -41,7 +41,7 @@ from dosrl.game import SchedulingGame, make_game
 from dosrl.solvers.exact import Solution, solve
 from dosrl.system import LinearSystem, make_system, spectral_radius
 
-__all__ = ["FamilyGame", "draw_game", "draw_family", "mass_quantile", "DEV_SEED", "HELD_OUT_SEED",
+__all__ = ["FamilyGame", "draw_game", "draw_family", "draw_arguments", "mass_quantile", "DEV_SEED", "HELD_OUT_SEED",
            "RHO_RANGE", "LAM_RANGE", "LAM_A_RANGE", "THRESHOLD_RANGE", "RATIO_RANGE", "MASS"]
 
 DEV_SEED = 0  # the draw the learners' defaults were developed on
@@ -205,10 +205,15 @@ def draw_family(seed: int, count: int = 8) -> list[FamilyGame]:
     return [draw_game(rng, i) for i in range(count)]
 
 
+def draw_arguments(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the options that choose a draw, ``--seed`` and ``--count`` (every script on the family)."""
+    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
+    ap.add_argument("--count", type=int, default=8, help="games in the draw")
+    return ap
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED)
-    ap.add_argument("--count", type=int, default=8)
+    ap = draw_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--overrides", action="store_true", help="also print each game's command-line overrides")
     args = ap.parse_args()
     for g in draw_family(args.seed, args.count):

@@ -1,20 +1,15 @@
 """The large-N family (benchmarks/large_n_family.py) and the learners' adaptive level (issue 11)."""
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
+from benchmarks import large_n_family as fam
 from dosrl.config import build_model
 from dosrl.evaluate import thresholds
 from dosrl.solvers.learning import OnPolicyLevel
 from dosrl.solvers.nash_q import NashQ, NashQSettings
 from dosrl.system import spectral_radius
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import large_n_family as fam  # noqa: E402
 
 
 @pytest.fixture(scope="module")

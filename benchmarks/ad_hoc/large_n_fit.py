@@ -14,9 +14,9 @@ error of the network and its optimiser. A learner whose fitted iteration cannot 
 ``Q*`` within 2% cannot return a pair within 2%, whatever its targets. (A real run does
 ``target_every = 30`` gradient steps per fitted iteration, about 13,000 in 300 s on 2 cores.)
 
-    python benchmarks/large_n_fit.py --seed 0                          # the development draw
-    python benchmarks/large_n_fit.py                                   # the held-out draw
-    python benchmarks/large_n_fit.py --set fourier_linear=32           # with Fourier features of tau / (N - 1)
+    python benchmarks/ad_hoc/large_n_fit.py --seed 0                   # the development draw
+    python benchmarks/ad_hoc/large_n_fit.py --out benchmarks/results/large_n_fit.json   # the held-out draw
+    python benchmarks/ad_hoc/large_n_fit.py --set fourier_linear=32    # with Fourier features of tau / (N - 1)
 """
 
 from __future__ import annotations
@@ -31,12 +31,13 @@ import torch
 import yaml
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_large_n import build  # noqa: E402
-from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
+if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from benchmarks._results import write_json  # noqa: E402
+from benchmarks.bench_large_n import build  # noqa: E402
+from benchmarks.large_n_family import draw_arguments, draw_family  # noqa: E402
 from dosrl import matrix_game  # noqa: E402
-from dosrl.checkpoint import atomic_write_json  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
 
 
@@ -62,9 +63,7 @@ def fit(family_game, seed: int, steps: int, points: int, changes: dict) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
-    ap.add_argument("--count", type=int, default=8)
+    ap = draw_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--games", default=None, help="comma-separated indices of the draw (default: all)")
     ap.add_argument("--seeds", default="0,1,2", help="network initialisations (solver.seed)")
     ap.add_argument("--steps", type=int, default=4000, help="gradient steps of the fit")
@@ -93,7 +92,7 @@ def main() -> None:
     print(f"worst seed <= 2% on {sum(w <= 0.02 for w in worst)} of {len(rows)} games; "
           f"median over all runs {100 * float(np.median([r['nash_conv'][-1] for row in rows for r in row['runs'].values()])):.2f}%")
     if args.out is not None:
-        atomic_write_json(args.out, {"seed": args.seed, "steps": args.steps, "changes": changes, "rows": rows})
+        write_json(args.out, {"seed": args.seed, "steps": args.steps, "changes": changes, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -22,8 +22,8 @@ It is an estimate, not a bound on every learner: a learner may spend its samples
 its errors are correlated across states. But one whose every cell is that far from exact cannot
 return a pair within 2%.
 
-    python benchmarks/large_n_bound.py                       # the held-out draw
-    python benchmarks/large_n_bound.py --steps benchmarks/large_n.json   # Nash-Q's env steps from the benchmark
+    python benchmarks/ad_hoc/large_n_bound.py                # the held-out draw
+    python benchmarks/ad_hoc/large_n_bound.py --steps benchmarks/results/large_n.json   # the learners' env steps there
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
+if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from benchmarks.large_n_family import draw_arguments, draw_family  # noqa: E402
 from dosrl import matrix_game  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
 
@@ -101,9 +102,7 @@ def level_tolerance(game, h: np.ndarray, value: float) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="the family's draw (default: the held-out one)")
-    ap.add_argument("--count", type=int, default=8)
+    ap = draw_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--steps", default=None,
                     help="a bench_large_n.py JSON: also the samples per cell of each learner's run")
     args = ap.parse_args()

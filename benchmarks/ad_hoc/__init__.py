@@ -1,0 +1,1 @@
+"""One-off probes (oracles built on the exact solution): benchmarks/README.md."""
