@@ -25,8 +25,9 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from . import checks
+from . import checks, renewal
 from .errors import ConfigError
+from .game_protocol import BestResponse, PairAnalysis, PairEvaluation, mean_levels, thresholds
 from .stochastic_game import TabularGame
 from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
 
@@ -36,8 +37,10 @@ OBJECTIVES = ("average", "discounted", "finite")
 
 
 @dataclass(frozen=True)
-class SchedulingGame:
-    """A validated truncated game; arrays are float64 numpy."""
+class SchedulingGame(PairAnalysis):
+    """A validated truncated game; arrays are float64 numpy. A :class:`~dosrl.game_protocol.Game`
+    whose states are the holding times ``0..N-1``: its pairs are solved by the banded renewal
+    form of :mod:`dosrl.renewal` (``O(N)`` per evaluation)."""
 
     N: int
     success: np.ndarray  # [m, n] arrival probability for (controller action, attacker action)
@@ -55,6 +58,14 @@ class SchedulingGame:
     # the physical level of each action, where the game has them (an SINR power game): what a
     # figure of the equilibrium plots; None: the action index is the level
     powers: tuple[tuple[float, ...], tuple[float, ...]] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_states(self) -> int:
+        return self.N
+
+    @property
+    def state_shape(self) -> tuple[int, ...]:
+        return (self.N,)
 
     @property
     def n_controller(self) -> int:
@@ -134,6 +145,64 @@ class SchedulingGame:
         r = np.einsum("si,sij,sj->s", x, stage, y)
         q = np.einsum("si,ij,sj->s", x, self.success, y)
         return r, q
+
+    # -- the Game protocol: exact analysis of stationary pairs (policies [N, k], unchecked) -----
+    def _eta(self, eta: float | None) -> float:
+        return (1.0 if self.objective == "average" else self.eta) if eta is None else float(eta)
+
+    def evaluate_pair(self, x: np.ndarray, y: np.ndarray, eta: float | None = None) -> PairEvaluation:
+        """Exact value, relative values, stationary law and rates of a stationary pair: one banded solve."""
+        r, q = self.pair_chain(x, y)
+        W, u = renewal.chain_values(r, q, self._eta(eta))
+        mu = renewal.stationary_distribution(q)
+        return PairEvaluation(value=W, relative_values=u, stationary=mu, p_transmit=float(mu @ (1.0 - x[:, 0])),
+                              p_attack=float(mu @ (1.0 - y[:, 0])), arrival=q, stage_cost=r)
+
+    def best_response(self, policy: np.ndarray, player: str, eta: float | None = None) -> BestResponse:
+        """``player``'s exact best response to the other's stationary ``policy`` (Howard's policy
+        iteration on the holding-time chain, the forced last state respected)."""
+        self.n_actions(player)  # a ConfigError for anything but the two players
+        stage, p = self.stage_cost(), self.success
+        if player == "controller":
+            cost, success = np.einsum("sij,sj->si", stage, policy), policy @ p.T
+        else:
+            cost, success = np.einsum("si,sij->sj", policy, stage), policy @ p
+        W, u, a = renewal.mdp_policy_iteration(cost, success, eta=self._eta(eta), maximise=player == "attacker",
+                                               mask=self.allowed_actions(player))
+        return BestResponse(W, u, a)
+
+    def stationary(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return renewal.stationary_distribution(self.pair_chain(x, y)[1])
+
+    def summary(self, x: np.ndarray, y: np.ndarray) -> dict:
+        """The single plant's keys of ``summary.json``: the pair's table and thresholds, the
+        levels it plays, the plant's LQG solution and the game's parameters. A time-varying pair
+        (``[K, N, k]``, finite horizon) is shown by its first step."""
+        finite = x.ndim == 3
+        first_x, first_y = (x[0], y[0]) if finite else (x, y)
+        levels = (None, None) if finite else mean_levels(self.stationary(x, y), x, y)
+        two = self.success.shape == (2, 2)
+        sys_ = self.system
+        return {
+            "policy": {"controller": first_x.tolist(), "attacker": first_y.tolist()},
+            "thresholds": {"controller": thresholds(first_x), "attacker": thresholds(first_y)},
+            "mean_level_controller": levels[0],
+            "mean_level_attacker": levels[1],
+            "feedback_gain": sys_.feedback_gain.tolist(),
+            "Pbar": sys_.Pbar.tolist(),
+            "lqg_constant": sys_.lqg_constant,
+            "bounded": self.bounded,
+            "condition20": {"threshold": self.condition20, "guaranteed_success": self.guaranteed_success},
+            "N": self.N,
+            "lam": float(self.success[-1, 0]) if two else None,
+            "lam_a": float(self.success[-1, -1]) if two else None,
+            "success": self.success.tolist(),
+            "cost_controller": self.cost_controller.tolist(),
+            "cost_attacker": self.cost_attacker.tolist(),
+            "powers": None if self.powers is None else {"tx_power": list(self.powers[0]),
+                                                        "jam_power": list(self.powers[1])},
+            "time_varying": finite,
+        }
 
     def tabular(self) -> TabularGame:
         """This game as a general :class:`~dosrl.stochastic_game.TabularGame` (its stationary

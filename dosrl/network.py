@@ -43,6 +43,7 @@ import scipy.sparse as sp
 
 from . import checks
 from .errors import ConfigError
+from .game_protocol import BestResponse, PairAnalysis, PairEvaluation
 from .stochastic_game import TabularGame, chain_values, mdp_policy_iteration, stationary_distribution
 from .system import LinearSystem, condition20_threshold, cost_table, make_system
 
@@ -76,8 +77,10 @@ def _members(masks: np.ndarray, K: int) -> np.ndarray:
 
 
 @dataclass(frozen=True, repr=False)
-class NetworkGame:
-    """A validated network game; arrays are float64 numpy (``[K]`` per link)."""
+class NetworkGame(PairAnalysis):
+    """A validated network game; arrays are float64 numpy (``[K]`` per link). A
+    :class:`~dosrl.game_protocol.Game` over the row-major holding-time vectors, analysed in its
+    factored form (sparse solves, ``O(S R)`` per player's MDP)."""
 
     K: int
     N: int
@@ -233,9 +236,19 @@ class NetworkGame:
         act = np.einsum("si,ij,sj->s", x, self.action_cost, y)
         return act + (probs * self.state_cost[self.next_states]).sum(1), self._sparse(probs)
 
-    def evaluate_pair(self, x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
-        """``(W, u)`` of a stationary pair (eq. (1) of :mod:`dosrl.stochastic_game`)."""
-        return chain_values(*self.pair_chain(x, y), self.eta_objective)
+    def _link_rates(self, mu: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``[K]`` each: how often each sensor transmits and each link is jammed under the law ``mu``."""
+        return mu @ x @ self.transmits(), mu @ y @ self.jams()
+
+    def evaluate_pair(self, x: np.ndarray, y: np.ndarray, eta: float | None = None) -> PairEvaluation:
+        """Exact value (eq. (1) of :mod:`dosrl.stochastic_game`), stationary law and per-link rates
+        of a stationary pair: two sparse solves on the pair's chain."""
+        r, P = self.pair_chain(x, y)
+        W, u = chain_values(r, P, self.eta_objective if eta is None else float(eta))
+        mu = stationary_distribution(P)
+        p_t, p_a = self._link_rates(mu, x, y)
+        return PairEvaluation(value=W, relative_values=u, stationary=mu, p_transmit=p_t, p_attack=p_a,
+                              arrival=np.einsum("si,sj,ijk->sk", x, y, self.link_success), stage_cost=r)
 
     def reply_mdp(self, policy: np.ndarray, player: str) -> tuple[np.ndarray, sp.csr_array]:
         """The MDP ``player`` faces when the other plays ``policy``: ``cost [S, k]``, ``T [S k, S]``."""
@@ -248,26 +261,46 @@ class NetworkGame:
             cost = policy @ self.action_cost + np.einsum("sjr,sr->sj", probs, sc)
         return cost, self._sparse(probs, probs.shape[1])
 
-    def best_response(self, policy: np.ndarray, player: str) -> tuple[float, np.ndarray, np.ndarray]:
+    def best_response(self, policy: np.ndarray, player: str, eta: float | None = None) -> BestResponse:
         """``player``'s exact best response to the other's stationary ``policy`` (Howard's policy
-        iteration on the factored MDP): ``(value, u, actions)``."""
+        iteration on the factored MDP)."""
         cost, T = self.reply_mdp(policy, checks.choice("player", player, ("controller", "attacker")))
-        return mdp_policy_iteration(cost, T, eta=self.eta_objective, maximise=player == "attacker")
+        return BestResponse(*mdp_policy_iteration(cost, T, eta=self.eta_objective if eta is None else float(eta),
+                                                  maximise=player == "attacker"))
 
-    def nash_conv(self, x: np.ndarray, y: np.ndarray) -> dict:
-        """``max_a J(x, a) - min_c J(c, y)`` with the pair's value (as :func:`dosrl.stochastic_game.nash_conv`)."""
-        value, _ = self.evaluate_pair(x, y)
-        br_a = self.best_response(x, "attacker")[0]
-        br_c = self.best_response(y, "controller")[0]
-        return {"nash_conv": br_a - br_c, "value": value, "attacker_best_response": br_a,
-                "controller_best_response": br_c}
+    def stationary(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return stationary_distribution(self.pair_chain(x, y)[1])
+
+    def rates(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._link_rates(self.stationary(x, y), x, y)
 
     def link_rates(self, x: np.ndarray, y: np.ndarray) -> dict:
-        """Per-link long-run rates of the pair: how often each sensor transmits and each link is
-        jammed, and the stationary law of the states."""
-        mu = stationary_distribution(self.pair_chain(x, y)[1])
-        return {"p_transmit": (mu @ x @ self.transmits()).tolist(), "p_attack": (mu @ y @ self.jams()).tolist(),
-                "stationary": mu}
+        """Per-link long-run rates of the pair (lists) and the stationary law of the states."""
+        mu = self.stationary(x, y)
+        p_t, p_a = self._link_rates(mu, x, y)
+        return {"p_transmit": p_t.tolist(), "p_attack": p_a.tolist(), "stationary": mu}
+
+    def summary(self, x: np.ndarray, y: np.ndarray) -> dict:
+        """The network's keys of ``summary.json``: its shape, action sets, per-link parameters and
+        the plants' LQG constants (the closed loop's cost is their sum plus ``J~``)."""
+        lqg = [float(p.lqg_constant) for p in self.plants]
+        return {
+            "game": "network",
+            "state_shape": list(self.state_shape),
+            "n_states": self.n_states,
+            "K": self.K,
+            "N": self.N,
+            "max_tx": self.max_tx,
+            "max_jam": self.max_jam,
+            "controller_actions": self.controller_actions.tolist(),
+            "attacker_actions": self.attacker_actions.tolist(),
+            "lam": self.lam.tolist(),
+            "lam_a": self.lam_a.tolist(),
+            "c_s": self.c_s.tolist(),
+            "c_a": self.c_a.tolist(),
+            "lqg_constants": lqg,
+            "lqg_constant": float(sum(lqg)),
+        }
 
     # -- identity ----------------------------------------------------------------------------
     def signature(self) -> dict:

@@ -111,10 +111,10 @@ def test_best_responses_on_a_product_space_beat_every_deterministic_reply():
     g = network("game.plants=[null,null]", "game.N=2", "game.lam_a=0.3", "game.max_jam=2")
     rng = np.random.default_rng(1)
     x = rng.dirichlet(np.ones(g.n_controller), g.n_states)
-    br, _, _ = g.best_response(x, "attacker")
+    br = g.best_response(x, "attacker").value
     best = -np.inf
     for acts in itertools.product(range(g.n_attacker), repeat=g.n_states):
-        best = max(best, g.evaluate_pair(x, np.eye(g.n_attacker)[list(acts)])[0])
+        best = max(best, g.evaluate_pair(x, np.eye(g.n_attacker)[list(acts)]).value)
     assert br == pytest.approx(best, rel=1e-10)
 
 
@@ -132,8 +132,9 @@ def test_large_states_use_gmres_and_agree_with_lu():
         iterative = g.evaluate_pair(x, y)
     finally:
         sg.DIRECT_MAX_STATES = old
-    assert iterative[0] == pytest.approx(direct[0], rel=1e-11)
-    np.testing.assert_allclose(iterative[1], direct[1], rtol=0, atol=1e-11 * np.abs(direct[1]).max())
+    assert iterative.value == pytest.approx(direct.value, rel=1e-11)
+    np.testing.assert_allclose(iterative.relative_values, direct.relative_values, rtol=0,
+                               atol=1e-11 * np.abs(direct.relative_values).max())
 
 
 @pytest.mark.parametrize("override, field", [

@@ -21,12 +21,11 @@ from ..checkpoint import CheckpointError, check_fingerprint, check_signature, lo
 from ..config import MODEL_GROUPS, model_from_config
 from ..envs import SchedulingGameEnv
 from ..errors import ConfigError
-from ..evaluate import best_response, evaluate_pair, nash_conv
-from ..montecarlo import monte_carlo, network_monte_carlo
-from ..network import NetworkGame
+from ..evaluate import best_response, nash_conv
 from ..policies import random_policy, threshold_policy
 from ..solvers.nash_q import NashQSettings, QLearningAttacker
 from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
+from .kinds import kind_of
 from .report import format_eval, write_outputs
 
 __all__ = ["evaluate_command", "mc_report", "model_of_checkpoint", "main"]
@@ -91,35 +90,8 @@ def _policies_for(cfg, game, data: dict | None):
 def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacker="policy") -> dict:
     """Monte Carlo score of a pair with its exact prediction: the contents of ``eval.json``."""
     ev_cfg = plain(ev_cfg)
-    if isinstance(game, NetworkGame):
-        if str(ev_cfg.get("method") or "auto") not in ("auto", "kernel"):
-            raise ConfigError(f"eval.method = {ev_cfg.get('method')!r}: a network game is simulated by its "
-                              "environments' kernels (eval.method=auto or kernel)")
-        out = network_monte_carlo(game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
-                                  batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)),
-                                  burn_in=ev_cfg.get("burn_in"), device=device)
-        out.update({"nash_conv": nash, "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000)),
-                    "requested_method": str(ev_cfg.get("method") or "auto")})
-        return out
-    res = monte_carlo(
-        game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
-        batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"),
-        device=device, method=str(ev_cfg.get("method") or "auto"), tilt=ev_cfg.get("tilt"),
-    )
-    out = res.as_dict()
-    out.update({
-        "nash_conv": nash,
-        "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
-        "attacker": attacker,
-        "policy": source,
-        "T": int(ev_cfg.get("T", 1_000_000)),
-        "seed": int(ev_cfg.get("seed", 0)),
-        "N": game.N,
-        "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
-        # the closed loop does not cap the holding time: its exact prediction is the untruncated one
-        "z_score_untruncated": ((res.avg_cost - res.predicted_cost_untruncated) / res.stderr
-                                if res.stderr > 0 and res.env == "closed_loop" else None),
-    })
+    out = kind_of(game).monte_carlo(game, x, y, ev_cfg, device)
+    out.update({"nash_conv": nash, "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000))})
     return out
 
 
@@ -161,68 +133,22 @@ def evaluate_command(cfg: DictConfig) -> dict:
         raise ConfigError(f"eval.attacker = {mode!r} is not one of {list(ATTACKERS)}")
     data = load_checkpoint(cfg.checkpoint) if cfg.get("checkpoint") else None
     system, game = model_of_checkpoint(data, cfg, cfg.checkpoint) if data is not None else build(cfg)
-    if isinstance(game, NetworkGame):
-        return _network_evaluate(cfg, game, data, mode)
+    kind = kind_of(game)
+    kind.check_evaluation(data, mode)
     x, y, source = _policies_for(cfg, game, data)
     nash = None
     if mode == "policy":
-        nash = nash_conv(game, x, y, eta=1.0)["nash_conv"]
+        nash = nash_conv(game, x, y, eta=kind.eval_eta)["nash_conv"]
     elif mode == "best_response":
-        _, y = best_response(game, x, "attacker", eta=1.0)
+        _, y = best_response(game, x, "attacker", eta=kind.eval_eta)
         source += ", attacker: exact best response"
     else:
         return adaptive_attacker_run(cfg, game, x, source)
     out = mc_report(game, x, y, cfg.eval, source, nash, device=str(cfg.get("device", "cpu")), attacker=mode)
     write_outputs(run_dir(), out, "eval.json")
-    print(format_eval(out), flush=True)
+    print(kind.format_eval(out), flush=True)
     print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
     return out
-
-
-def _network_evaluate(cfg: DictConfig, game: NetworkGame, data: dict | None, mode: str) -> dict:
-    """A network checkpoint scored by Monte Carlo (``eval.env``: scheduling or closed_loop), its
-    pair judged exactly; ``eval.attacker=best_response`` plays the attacker's exact reply."""
-    import numpy as np
-
-    if data is None:
-        raise ConfigError("a network game is evaluated from a checkpoint (checkpoint=PATH); policy=threshold|random "
-                          "are single-plant policies")
-    if mode == "q_learning":
-        raise ConfigError("eval.attacker=q_learning is for single-plant games; for a network use policy or "
-                          "best_response")
-    x, y = data["controller"].numpy(), data["attacker"].numpy()
-    source = f"checkpoint {cfg.checkpoint}"
-    nash = None
-    if mode == "policy":
-        nash = game.nash_conv(x, y)["nash_conv"]
-    else:
-        _, _, actions = game.best_response(x, "attacker")
-        y = np.eye(game.n_attacker)[actions]
-        source += ", attacker: exact best response"
-    out = mc_report(game, x, y, cfg.eval, source, nash, device=str(cfg.get("device", "cpu")), attacker=mode)
-    write_outputs(run_dir(), out, "eval.json")
-    print(format_network_eval(out), flush=True)
-    print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
-    return out
-
-
-def format_network_eval(r: dict) -> str:
-    """The console report of ``python -m dosrl.evaluate`` on a network checkpoint."""
-    pred = "[sum_k tr(S_k Q_k) + J~]" if r["env"] == "closed_loop" else "[J~]"
-    lines = [
-        f"dosrl.evaluate — {r['policy']} on {r['env']} (network of K = {r['K']} plants, N = {r['N']})",
-        f"  Monte Carlo cost       {r['avg_cost']:.6g} +- {r['stderr']:.3g}  ({r['steps']} steps, {r['batch']} envs, "
-        f"burn-in {r['burn_in']})",
-        f"  predicted (exact)      {r['predicted_cost']:.6g}   {pred}",
-        *([f"  (MC - exact) / stderr  {r['z_score']:+.2f}"] if r.get("z_score") is not None else []),
-        f"  p_transmit per link    {', '.join(f'{p:.4f}' for p in r['p_transmit'])}  (exact "
-        f"{', '.join(f'{p:.4f}' for p in r['p_transmit_exact'])})",
-        f"  p_attack per link      {', '.join(f'{p:.4f}' for p in r['p_attack'])}  (exact "
-        f"{', '.join(f'{p:.4f}' for p in r['p_attack_exact'])})",
-        f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
-        f"  speed                  {r['steps_per_s']:.3g} env-steps/s",
-    ]
-    return "\n".join(lines)
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="evaluate")

@@ -11,9 +11,9 @@ from omegaconf import DictConfig
 from ..checkpoint import atomic_write_json
 from ..evaluate import policy_summary
 from ..game import SchedulingGame
-from ..system import LinearSystem
+from ..game_protocol import Game
 
-__all__ = ["make_summary", "format_report", "format_eval", "format_seconds", "time_line", "write_outputs"]
+__all__ = ["make_summary", "write_levels_figure", "format_report", "format_eval", "format_seconds", "time_line", "write_outputs"]
 
 
 def format_seconds(s: float) -> str:
@@ -25,51 +25,50 @@ def format_seconds(s: float) -> str:
     return f"{int(s // 60)} min {s % 60:.0f} s"
 
 
-def make_summary(cfg: DictConfig, system: LinearSystem, game: SchedulingGame, solver: str,
-                 controller: np.ndarray, attacker: np.ndarray, solve_s: float, checkpoint: Path | None,
-                 extra: dict | None = None) -> dict:
+def _json(v):
+    """A rate as ``summary.json`` holds it: a number (one plant) or a list (one per link)."""
+    return v.tolist() if isinstance(v, np.ndarray) else v
+
+
+def make_summary(cfg: DictConfig, game: Game, solver: str, controller: np.ndarray, attacker: np.ndarray,
+                 solve_s: float, checkpoint: Path | None, extra: dict | None = None) -> dict:
+    """``summary.json`` of any game: the pair judged exactly (:func:`dosrl.policy_summary`), the
+    game's own keys (:meth:`Game.summary <dosrl.game_protocol.Game.summary>`), the closed loop's
+    cost (the LQG constant plus the value; a finite horizon's constant is the solver's) and the run's."""
     ps = policy_summary(game, controller, attacker)
-    finite = controller.ndim == 3
+    own = game.summary(controller, attacker)
+    lqg = (extra or {}).get("lqg_constant", own["lqg_constant"])  # a finite horizon's: time-varying S_k
     summary = {
         "solver": solver,
         "objective": game.objective,
         "value": ps["value"],
-        "policy": {
-            "controller": controller[0].tolist() if finite else controller.tolist(),
-            "attacker": attacker[0].tolist() if finite else attacker.tolist(),
-        },
-        "thresholds": ps["thresholds"],
-        "p_transmit": ps["p_transmit"],
-        "p_attack": ps["p_attack"],
-        "mean_level_controller": ps["mean_level_controller"],
-        "mean_level_attacker": ps["mean_level_attacker"],
         "nash_conv": ps["nash_conv"],
         "attacker_best_response": ps["attacker_best_response"],
         "controller_best_response": ps["controller_best_response"],
-        "feedback_gain": system.feedback_gain.tolist(),
-        "Pbar": system.Pbar.tolist(),
-        "lqg_constant": system.lqg_constant,
-        "closed_loop_cost": system.lqg_constant + ps["value"],
-        "bounded": game.bounded,
-        "condition20": {"threshold": game.condition20, "guaranteed_success": game.guaranteed_success},
-        "N": game.N,
-        "lam": float(game.success[-1, 0]) if game.success.shape == (2, 2) else None,
-        "lam_a": float(game.success[-1, -1]) if game.success.shape == (2, 2) else None,
-        "success": game.success.tolist(),
-        "cost_controller": game.cost_controller.tolist(),
-        "cost_attacker": game.cost_attacker.tolist(),
-        "powers": None if game.powers is None else {"tx_power": list(game.powers[0]), "jam_power": list(game.powers[1])},
-        "time_varying": finite,
+        "p_transmit": _json(ps["p_transmit"]),
+        "p_attack": _json(ps["p_attack"]),
+        **own,
+        "closed_loop_cost": lqg + ps["value"],
         "solve_s": solve_s,
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
         "seed": int(cfg.seed),
     }
-    if finite:
-        summary["lqg_constant"] = (extra or {}).get("lqg_constant", summary["lqg_constant"])
-        summary["closed_loop_cost"] = summary["lqg_constant"] + ps["value"]
     summary.update(extra or {})
     summary["_stationary"] = ps["stationary"]
     return summary
+
+
+def write_levels_figure(out: Path, solver: str, game: SchedulingGame, x: np.ndarray, y: np.ndarray,
+                        summary: dict) -> None:
+    """``levels.png`` (``summary["levels_figure"]``): the levels a multi-level equilibrium plays."""
+    if max(game.n_controller, game.n_attacker) <= 2:
+        return
+    from .figures import levels_figure, save_figure
+
+    x, y = (x[0], y[0]) if x.ndim == 3 else (x, y)
+    summary["levels_figure"] = str(save_figure(
+        levels_figure(x, y, game.powers, summary.get("_stationary"), f"{solver}: levels played, N = {game.N}"),
+        Path(out) / "levels.png"))
 
 
 def time_line(summary: dict) -> str:

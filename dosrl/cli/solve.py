@@ -15,9 +15,8 @@ from omegaconf import DictConfig
 from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
-from ..game import SchedulingGame
-from ..network import NetworkGame
-from ..solvers.exact import Solution, solve_finite, solve_stationary
+from ..game_protocol import Game
+from ..solvers.exact import Solution, solve, solve_finite
 from .hydra_config import (
     CONF_DIR,
     build,
@@ -29,7 +28,8 @@ from .hydra_config import (
     run_dir,
     task_overrides,
 )
-from .report import format_report, make_summary, write_outputs
+from .kinds import kind_of
+from .report import make_summary, write_outputs
 
 __all__ = ["solve_command", "main", "SOLVERS"]
 
@@ -38,14 +38,15 @@ __all__ = ["solve_command", "main", "SOLVERS"]
 SOLVERS = ("exact", "nash_q", "minimax_dqn", "model_based")
 
 
-def run_exact(cfg: DictConfig, game: SchedulingGame) -> tuple[Solution, dict]:
-    """``solver=exact``: strategy iteration (stationary objectives) or backward DP (finite)."""
+def run_exact(cfg: DictConfig, game: Game) -> tuple[Solution, dict]:
+    """``solver=exact``: strategy iteration (stationary objectives, any game) or backward DP
+    (finite horizon). A game too large for the exact solver is refused before anything is written."""
     scfg = plain(cfg.solver)
     if game.objective == "finite":
         sol = solve_finite(game)
         return sol, {"lqg_constant": sol.extra["lqg_constant"], "horizon": game.horizon}
-    sol = solve_stationary(game, tol=checks.number("solver.tol", scfg.get("tol", 1e-11), 0.0, low_open=True),
-                           max_iter=checks.integer("solver.max_iter", scfg.get("max_iter", 500)))
+    sol = solve(game, tol=checks.number("solver.tol", scfg.get("tol", 1e-11), 0.0, low_open=True),
+                max_iter=checks.integer("solver.max_iter", scfg.get("max_iter", 500)))
     return sol, {"iterations": sol.iterations, "residual": sol.residual, "method": sol.extra["method"]}
 
 
@@ -53,7 +54,8 @@ def run_exact(cfg: DictConfig, game: SchedulingGame) -> tuple[Solution, dict]:
 def solve_command(cfg: DictConfig) -> dict:
     solver = str(cfg.solver.name)
     checks.choice("solver.name", solver, SOLVERS)
-    system, game = build(cfg)
+    _, game = build(cfg)
+    kind = kind_of(game)
     out = run_dir()
     fingerprint = config_hash(cfg)
     if cfg.get("skip_existing") and finished(out, fingerprint):
@@ -61,8 +63,6 @@ def solve_command(cfg: DictConfig) -> dict:
         return {"skipped": True}
     post_eval = plain(cfg.post_eval) if cfg.get("post_eval") else None
     ckpt = out / str(cfg.get("checkpoint_name", "policy.pt"))
-    if isinstance(game, NetworkGame):
-        return _network_command(cfg, game, solver, out, ckpt, fingerprint, post_eval)
     if solver == "exact":
         sol, extra = run_exact(cfg, game)
         save_checkpoint(ckpt, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
@@ -72,7 +72,7 @@ def solve_command(cfg: DictConfig) -> dict:
         from .training import train
 
         sol, extra = train(cfg, game, out, solver)  # checkpoints as it goes, with its training state
-    summary = make_summary(cfg, system, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
+    summary = make_summary(cfg, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
     if post_eval:  # score the saved policy by Monte Carlo, as python -m dosrl.evaluate would
         if sol.controller.ndim == 3:
             raise ConfigError("post_eval scores stationary policies by Monte Carlo; a finite-horizon solution is "
@@ -83,42 +83,13 @@ def solve_command(cfg: DictConfig) -> dict:
                         str(cfg.get("device", "cpu")))
         write_outputs(out, rep, "eval.json")
         summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
-    if max(game.n_controller, game.n_attacker) > 2:  # a figure of the levels the equilibrium plays
-        from .figures import levels_figure, save_figure
-
-        x, y = (sol.controller[0], sol.attacker[0]) if sol.controller.ndim == 3 else (sol.controller, sol.attacker)
-        summary["levels_figure"] = str(save_figure(
-            levels_figure(x, y, game.powers, summary.get("_stationary"), f"{solver}: levels played, N = {game.N}"),
-            out / "levels.png"))
+    kind.write_files(out, solver, game, sol.controller, sol.attacker, summary)  # policy.npz, figures
     summary["config_hash"] = fingerprint
     summary["complete"] = True
     write_outputs(out, summary)  # written last: its presence marks a finished job
-    print(format_report(summary, game), flush=True)
+    print(kind.format_report(summary, game), flush=True)
     print(f"  summary: {out / 'summary.json'}", flush=True)
     return {k: v for k, v in summary.items() if not k.startswith("_") and k not in ("policy", "history")}
-
-
-def _network_command(cfg: DictConfig, game: NetworkGame, solver: str, out, ckpt, fingerprint: str,
-                     post_eval: dict | None) -> dict:
-    """``game=network``: K plants on one channel (:mod:`dosrl.cli.network`)."""
-    from .network import format_network_report, run_network
-
-    if solver == "exact":
-        game.check_exact_size()  # before anything is written
-    summary = run_network(cfg, game, solver, out, ckpt)
-    if post_eval:
-        from .evaluate import mc_report
-
-        rep = mc_report(game, summary["_controller"], summary["_attacker"], post_eval, f"checkpoint {ckpt}", summary["nash_conv"],
-                        str(cfg.get("device", "cpu")))
-        write_outputs(out, rep, "eval.json")
-        summary["mc_cost"], summary["mc_stderr"] = rep["avg_cost"], rep["stderr"]
-    summary["config_hash"] = fingerprint
-    summary["complete"] = True
-    write_outputs(out, summary)  # written last: its presence marks a finished job
-    print(format_network_report(summary, game), flush=True)
-    print(f"  summary: {out / 'summary.json'}", flush=True)
-    return {k: v for k, v in summary.items() if not k.startswith("_") and k != "history"}
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

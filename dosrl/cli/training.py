@@ -33,6 +33,7 @@ from ..solvers.model_based import ModelBased, ModelBasedSettings
 from ..solvers.nash_q import NashQ, NashQSettings
 from .figures import policy_figure, stage_value_figure
 from .hydra_config import plain, resolved_config, task_overrides
+from .kinds import kind_of
 from .monitor import Monitor
 
 __all__ = ["LEARNERS", "LoopSettings", "train", "load_resume_state"]
@@ -201,16 +202,12 @@ class ExactReference:
         if not self.active:
             return {}
         try:
-            if isinstance(self.game, NetworkGame):
-                nc, rates = self.game.nash_conv(x, y), self.game.link_rates(x, y)
-                out = {"exact/nash_conv": nc["nash_conv"], "exact/value": nc["value"],
-                       **{f"exact/p_transmit_{k}": p for k, p in enumerate(rates["p_transmit"])},
-                       **{f"exact/p_attack_{k}": p for k, p in enumerate(rates["p_attack"])}}
-            else:
-                nc = nash_conv(self.game, x, y)
-                ev = evaluate_pair(self.game, x, y)
-                out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, "exact/p_transmit": ev.p_transmit,
-                       "exact/p_attack": ev.p_attack}
+            nc, ev = nash_conv(self.game, x, y), evaluate_pair(self.game, x, y)
+            # a network's rates are per link: one scalar each
+            rates = ({"exact/p_transmit": ev.p_transmit, "exact/p_attack": ev.p_attack} if np.ndim(ev.p_transmit) == 0
+                     else {**{f"exact/p_transmit_{k}": float(p) for k, p in enumerate(ev.p_transmit)},
+                           **{f"exact/p_attack_{k}": float(p) for k, p in enumerate(ev.p_attack)}})
+            out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, **rates}
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
             return {}
@@ -222,8 +219,6 @@ class ExactReference:
 def _pair_value(game: SchedulingGame, x: np.ndarray, y: np.ndarray) -> float | None:
     """The exact value of a pair under the game's objective (None if it cannot be computed)."""
     try:
-        if isinstance(game, NetworkGame):
-            return float(game.evaluate_pair(x, y)[0])
         return float(evaluate_pair(game, x, y).value)
     except Exception:  # noqa: BLE001 - reported as null rather than ending the run
         return None
@@ -270,7 +265,7 @@ def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -
     last_logged = history[-1]["env_steps"] if history else None
     last_figure = None
 
-    network = isinstance(game, NetworkGame)
+    network = not kind_of(game).one_holding_time
 
     def figures(x: np.ndarray, y: np.ndarray, steps: int) -> None:
         nonlocal next_fig, last_figure

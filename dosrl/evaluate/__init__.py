@@ -1,8 +1,9 @@
 """Exact analysis of policies in G^N: the model-based ground truth every learner and every
 simulation is judged by.
 
-* :mod:`.stationary` — exact value and stationary law of a stationary pair (one ``O(N)`` banded
-  renewal solve), each side's best response (Howard's policy iteration), NashConv, thresholds;
+* :mod:`.stationary` — exact value and stationary law of a stationary pair, each side's best
+  response (Howard's policy iteration), NashConv, thresholds: checked entry points for any game
+  (:class:`~dosrl.game_protocol.Game`; one plant's banded ``O(N)`` solves are :mod:`dosrl.renewal`);
 * :mod:`.finite` — the same for time-varying pairs over a finite horizon (Theorem 1);
 * :mod:`.tails` — how much of a value sits in rarely visited deep states, and the cost of the
   uncapped closed loop (Monte Carlo diagnostics);
@@ -13,6 +14,7 @@ simulation is judged by.
 
 from .finite import finite_best_response, finite_evaluate, finite_rates
 from .stationary import (
+    NashConv,
     PairEvaluation,
     best_response,
     chain_values,
@@ -28,6 +30,7 @@ from .summary import policy_summary
 from .tails import rare_state_share, untruncated_value
 
 __all__ = [
+    "NashConv",
     "PairEvaluation",
     "best_response",
     "chain_values",

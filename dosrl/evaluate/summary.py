@@ -5,19 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..game import SchedulingGame
+from ..game_protocol import Game, NashConv, mean_levels
 from .finite import finite_best_response, finite_evaluate, finite_rates
-from .stationary import evaluate_pair, nash_conv, thresholds
+from .stationary import evaluate_pair, thresholds
 
 __all__ = ["policy_summary"]
 
 
-def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray) -> dict:
+def policy_summary(game: Game, controller: np.ndarray, attacker: np.ndarray) -> dict:
     """Value, NashConv, both best responses, rates, mean levels, thresholds and stationary law of a pair.
 
-    Stationary pairs (``[N, k]``) are judged under ``game.objective`` (average cost, or the
-    ``(1 - eta)``-normalised discounted value); time-varying pairs (``[K, N, k]``) over the
-    horizon ``K`` (Theorem 1). Thresholds are those of the first step's policies.
+    Stationary pairs (``[S, k]``, any game) are judged under ``game.objective`` (average cost, or
+    the ``(1 - eta)``-normalised discounted value); time-varying pairs (``[K, N, k]``, one plant)
+    over the horizon ``K`` (Theorem 1). Thresholds are those of the first step's policies, and
+    only where the state is one holding time (None for a network); a network's rates are per link.
     """
     controller, attacker = np.asarray(controller, dtype=np.float64), np.asarray(attacker, dtype=np.float64)
     if controller.ndim == 3:
@@ -31,11 +32,14 @@ def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.nd
         levels = (None, None)
     else:
         pe = evaluate_pair(game, controller, attacker)
-        nc = nash_conv(game, controller, attacker)
-        value, br_a, br_c = pe.value, nc["attacker_best_response"], nc["controller_best_response"]
+        # the pair is evaluated once: NashConv from its value and the two exact replies
+        nc = NashConv.of(pe.value, game.best_response(controller, "attacker").value,
+                         game.best_response(attacker, "controller").value)
+        value, br_a, br_c = pe.value, nc.attacker_best_response, nc.controller_best_response
         p_t, p_a, stationary = pe.p_transmit, pe.p_attack, pe.stationary
         first_c, first_a = controller, attacker
-        levels = tuple(float(stationary @ (p @ np.arange(p.shape[1]))) for p in (controller, attacker))
+        levels = mean_levels(stationary, controller, attacker)
+    one_chain = len(game.state_shape) == 1
     return {
         "value": value,
         "nash_conv": br_a - br_c,
@@ -46,6 +50,7 @@ def policy_summary(game: SchedulingGame, controller: np.ndarray, attacker: np.nd
         # the stationary mean of the action index (0 = idle): the level played, multi-level games
         "mean_level_controller": levels[0],
         "mean_level_attacker": levels[1],
-        "thresholds": {"controller": thresholds(first_c), "attacker": thresholds(first_a)},
+        "thresholds": {"controller": thresholds(first_c) if one_chain else None,
+                       "attacker": thresholds(first_a) if one_chain else None},
         "stationary": stationary,
     }

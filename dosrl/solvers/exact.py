@@ -163,13 +163,14 @@ def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) ->
     return sol
 
 
-def solve(game: SchedulingGame | NetworkGame | TabularGame) -> Solution:
+def solve(game: SchedulingGame | NetworkGame | TabularGame, tol: float = 1e-11, max_iter: int = 500) -> Solution:
     """Solve ``game`` under its own objective (a :class:`~dosrl.stochastic_game.TabularGame`
-    under its ``eta``)."""
+    under its ``eta``): any :class:`~dosrl.game_protocol.Game`, by the solver its structure
+    allows. ``tol`` and ``max_iter`` bound the strategy iteration (not used by a finite horizon)."""
     if isinstance(game, TabularGame):
-        return solve_tabular(game)
+        return solve_tabular(game, tol=tol, max_iter=max_iter)
     if isinstance(game, NetworkGame):
-        return solve_network(game)
+        return solve_network(game, tol=tol, max_iter=max_iter)
     if game.objective == "finite":
         return solve_finite(game)
-    return solve_stationary(game)
+    return solve_stationary(game, tol=tol, max_iter=max_iter)

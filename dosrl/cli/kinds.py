@@ -1,0 +1,111 @@
+"""The one place the command layer looks at the kind of game.
+
+Solving, learning, judging and summarising go through the :class:`~dosrl.game_protocol.Game`
+protocol and are the same for every game. What differs is what a run writes and prints:
+:func:`kind_of` returns the game's :class:`Kind`, which holds exactly that (its extra files, its
+console reports, which policies ``python -m dosrl.evaluate`` can score, and its Monte Carlo run).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..evaluate import evaluate_pair
+from ..game_protocol import Game
+from ..network import NetworkGame
+from .network import format_network_eval, format_network_report, write_network_files
+from .report import format_eval, format_report, write_levels_figure
+
+__all__ = ["Kind", "PLANT", "NETWORK", "kind_of"]
+
+
+def _mc_kwargs(ev_cfg: dict, device: str) -> dict:
+    """The ``eval`` settings every Monte Carlo run takes."""
+    return dict(env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000), batch=ev_cfg.get("batch", 10_000),
+                seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"), device=device)
+
+
+class Kind:
+    """One plant's holding-time game (:class:`~dosrl.game.SchedulingGame`)."""
+
+    # the figures and thresholds plot policies against one holding time
+    one_holding_time = True
+    # the discount the Monte Carlo command judges a pair by: 1, the average cost it measures
+    eval_eta: float | None = 1.0
+
+    def write_files(self, out: Path, solver: str, game: Game, x: np.ndarray, y: np.ndarray, summary: dict) -> None:
+        """The files a run writes besides ``summary.json`` and the checkpoint (their paths into ``summary``)."""
+        write_levels_figure(out, solver, game, x, y, summary)
+
+    def format_report(self, summary: dict, game: Game) -> str:
+        return format_report(summary, game)
+
+    def format_eval(self, r: dict) -> str:
+        return format_eval(r)
+
+    def check_evaluation(self, data: dict | None, mode: str) -> None:
+        """Refuse, with one line, what ``python -m dosrl.evaluate`` cannot score in this kind of game."""
+
+    def monte_carlo(self, game: Game, x: np.ndarray, y: np.ndarray, ev_cfg: dict, device: str) -> dict:
+        """The Monte Carlo estimate with its exact predictions: the game's share of ``eval.json``."""
+        from ..montecarlo import monte_carlo
+
+        res = monte_carlo(game, x, y, **_mc_kwargs(ev_cfg, device), method=str(ev_cfg.get("method") or "auto"),
+                          tilt=ev_cfg.get("tilt"))
+        out = res.as_dict()
+        out.update({
+            "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
+            "seed": int(ev_cfg.get("seed", 0)),
+            "N": game.N,
+            "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
+            # the closed loop does not cap the holding time: its exact prediction is the untruncated one
+            "z_score_untruncated": ((res.avg_cost - res.predicted_cost_untruncated) / res.stderr
+                                    if res.stderr > 0 and res.env == "closed_loop" else None),
+        })
+        return out
+
+
+class NetworkKind(Kind):
+    """K plants on one channel (:class:`~dosrl.network.NetworkGame`, :mod:`dosrl.cli.network`)."""
+
+    one_holding_time = False
+    eval_eta = None  # judged under its own objective
+
+    def write_files(self, out, solver, game, x, y, summary) -> None:
+        write_network_files(out, solver, game, x, y, summary)
+
+    def format_report(self, summary: dict, game: Game) -> str:
+        return format_network_report(summary, game)
+
+    def format_eval(self, r: dict) -> str:
+        return format_network_eval(r)
+
+    def check_evaluation(self, data, mode) -> None:
+        if data is None:
+            raise ConfigError("a network game is evaluated from a checkpoint (checkpoint=PATH); policy=threshold|random "
+                              "are single-plant policies")
+        if mode == "q_learning":
+            raise ConfigError("eval.attacker=q_learning is for single-plant games; for a network use policy or "
+                              "best_response")
+
+    def monte_carlo(self, game, x, y, ev_cfg, device) -> dict:
+        from ..montecarlo import network_monte_carlo
+
+        method = str(ev_cfg.get("method") or "auto")
+        if method not in ("auto", "kernel"):
+            raise ConfigError(f"eval.method = {ev_cfg.get('method')!r}: a network game is simulated by its "
+                              "environments' kernels (eval.method=auto or kernel)")
+        out = network_monte_carlo(game, x, y, **_mc_kwargs(ev_cfg, device))
+        out["requested_method"] = method
+        return out
+
+
+PLANT, NETWORK = Kind(), NetworkKind()
+
+
+def kind_of(game: Game) -> Kind:
+    """The kind of ``game``: the command layer's only look at it."""
+    return NETWORK if isinstance(game, NetworkGame) else PLANT
