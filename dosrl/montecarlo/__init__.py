@@ -43,13 +43,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from . import checks
-from .envs import ClosedLoopKernel, NetworkKernel, NetworkLoopKernel, SchedulingKernel
-from .errors import ConfigError
-from .evaluate import evaluate_pair, rare_state_share, untruncated_value
-from .game import SchedulingGame
-from .network import NetworkGame
-from .policies import cdf_table, inverse_cdf
+from .. import checks
+from ..envs import ClosedLoopKernel, NetworkKernel, NetworkLoopKernel, SchedulingKernel
+from ..errors import ConfigError
+from ..evaluate import evaluate_pair, rare_state_share, untruncated_value
+from ..game import SchedulingGame
+from ..network import NetworkGame
+from ..policies import cdf_table, inverse_cdf
 
 __all__ = ["MCResult", "monte_carlo", "network_monte_carlo", "importance_variance", "choose_tilt", "DEFAULT_BURN_IN",
            "METHODS"]
