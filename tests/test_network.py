@@ -178,10 +178,10 @@ def test_monte_carlo_agrees_with_separation(env):
     sol = solve(g)
     r = network_monte_carlo(g, sol.controller, sol.attacker, env=env, T=400_000, batch=4000, seed=5)
     lqg = sum(p.lqg_constant for p in g.plants)
-    assert r["predicted_cost"] == pytest.approx(sol.value + (lqg if env == "closed_loop" else 0.0))
-    assert abs(r["z_score"]) < 4.0
-    assert r["stderr"] < 0.01 * r["predicted_cost"]
-    np.testing.assert_allclose(r["p_transmit"], r["p_transmit_exact"], atol=0.01)
+    assert r.predicted_cost == pytest.approx(sol.value + (lqg if env == "closed_loop" else 0.0))
+    assert abs(r.z_score) < 4.0
+    assert r.stderr < 0.01 * r.predicted_cost
+    np.testing.assert_allclose(r.p_transmit, r.p_transmit_exact, atol=0.01)
 
 
 def test_nash_q_tables_refused_with_their_size():

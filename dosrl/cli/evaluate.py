@@ -97,7 +97,7 @@ def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacke
                               "environments' kernels (eval.method=auto or kernel)")
         out = network_monte_carlo(game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
                                   batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)),
-                                  burn_in=ev_cfg.get("burn_in"), device=device)
+                                  burn_in=ev_cfg.get("burn_in"), device=device).as_dict()
         out.update({"nash_conv": nash, "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000)),
                     "requested_method": str(ev_cfg.get("method") or "auto")})
         return out

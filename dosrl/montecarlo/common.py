@@ -1,0 +1,140 @@
+"""What every Monte Carlo estimator shares: the run's budget, the batch means, and the result.
+
+:class:`MCResult` is built in one place, :func:`build_result`. A single plant's
+:meth:`MCResult.as_dict` and a network game's give the keys their ``eval.json`` has always had
+(:data:`PLANT_KEYS`, :data:`NETWORK_KEYS`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+from .. import checks
+
+__all__ = ["DEFAULT_BURN_IN", "NETWORK_KEYS", "PLANT_KEYS", "Budget", "MCResult", "batch_mean", "build_result"]
+
+DEFAULT_BURN_IN = {"scheduling": 0, "closed_loop": 200}
+
+
+@dataclass
+class MCResult:
+    """A Monte Carlo average cost with its standard error and its exact prediction.
+
+    ``p_transmit`` and ``p_attack`` are shares of the measured steps; a network game's are per
+    link. ``rare_state_share``, ``predicted_cost_untruncated`` and ``reliable`` are the single
+    plant's diagnostics (None on a network game); ``tilt``, ``ess``, ``cycles`` and
+    ``predicted_stderr`` are importance sampling's (None otherwise); ``K``, ``state_shape`` and
+    the exact per-link rates are a network game's (None on a single plant).
+    """
+
+    avg_cost: float
+    stderr: float
+    p_transmit: float | list[float]
+    p_attack: float | list[float]
+    predicted_cost: float  # lqg_constant + exact_value
+    steps: int  # measured steps (burn-in excluded)
+    simulated_steps: int
+    seconds: float
+    steps_per_s: float  # simulated steps per second
+    env: str
+    batch: int
+    burn_in: int
+    method: str  # the sampling method that ran: importance | fused | kernel
+    exact_value: float  # J~ of the pair
+    lqg_constant: float  # the plants' sum tr(S Q) on the closed loop, else 0
+    seed: int
+    N: int
+    rare_state_share: float | None = None  # share of J~ from states expected < 30 visits in T steps
+    predicted_cost_untruncated: float | None = None  # what an uncapped holding time costs (closed loop)
+    reliable: bool | None = None  # the standard error can be trusted (plain: rare_state_share <= 1%; importance: ess >= 1000)
+    requested_method: str = ""  # eval.method as given (auto: the method above is its choice)
+    # importance sampling: the channel's tilt, Kish's effective sample size of the cycles'
+    # weights, the number of complete cycles, and the standard error the exact second moments
+    # predict for this budget
+    tilt: float | None = None
+    ess: float | None = None
+    cycles: int | None = None
+    predicted_stderr: float | None = None
+    # network games: links, the product state's shape, the exact per-link rates
+    K: int | None = None
+    state_shape: list[int] | None = None
+    p_transmit_exact: list[float] | None = None
+    p_attack_exact: list[float] | None = None
+
+    @property
+    def z_score(self) -> float | None:
+        """``(avg_cost - predicted_cost) / stderr`` (None without a positive standard error)."""
+        return (self.avg_cost - self.predicted_cost) / self.stderr if self.stderr > 0 else None
+
+    def as_dict(self) -> dict:
+        """The ``eval.json`` fields: :data:`PLANT_KEYS` or, for a network game, :data:`NETWORK_KEYS`."""
+        fields = {**asdict(self), "z_score": self.z_score}
+        return {k: fields[k] for k in (PLANT_KEYS if self.K is None else NETWORK_KEYS)}
+
+
+PLANT_KEYS = ("avg_cost", "stderr", "p_transmit", "p_attack", "predicted_cost", "steps", "simulated_steps", "seconds",
+              "steps_per_s", "env", "batch", "burn_in", "rare_state_share", "predicted_cost_untruncated", "reliable",
+              "method", "requested_method", "tilt", "ess", "cycles", "predicted_stderr")
+NETWORK_KEYS = ("env", "avg_cost", "stderr", "predicted_cost", "exact_value", "lqg_constant", "z_score", "p_transmit",
+                "p_attack", "p_transmit_exact", "p_attack_exact", "steps", "batch", "burn_in", "seed", "seconds",
+                "steps_per_s", "method", "N", "K", "state_shape")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """``T`` steps spread over ``batch`` independent environments of ``steps`` measured steps
+    each, after ``burn_in``; the run's device and random generator."""
+
+    env: str
+    T: int
+    batch: int
+    steps: int
+    burn_in: int
+    seed: int
+    dev: torch.device
+    gen: torch.Generator
+
+    @classmethod
+    def check(cls, env: str, T, batch, burn_in, seed, device) -> Budget:
+        """Validate the ``eval`` settings and seed the generator."""
+        checks.choice("eval.env", env, sorted(DEFAULT_BURN_IN))
+        T, batch = checks.integer("eval.T", T), checks.integer("eval.batch", batch)
+        burn_in = checks.integer("eval.burn_in", burn_in, 0, allow_none=True)
+        batch = min(batch, T)
+        dev = torch.device(device)
+        return cls(env=env, T=T, batch=batch, steps=math.ceil(T / batch),
+                   burn_in=DEFAULT_BURN_IN[env] if burn_in is None else burn_in, seed=int(seed), dev=dev,
+                   gen=torch.Generator(device=dev).manual_seed(int(seed)))
+
+    @property
+    def measured(self) -> int:
+        return self.steps * self.batch
+
+    @property
+    def simulated(self) -> int:
+        return (self.burn_in + self.steps) * self.batch
+
+
+def batch_mean(total: torch.Tensor, run: Budget) -> tuple[float, float]:
+    """The mean of the environments' time averages and its standard error (the environments are
+    independent; NaN with one environment)."""
+    means = total / run.steps
+    stderr = float(means.std(unbiased=True) / math.sqrt(run.batch)) if run.batch > 1 else float("nan")
+    return float(means.mean()), stderr
+
+
+def build_result(run: Budget, *, avg_cost: float, stderr: float, rates, exact_value: float, lqg_constant: float,
+                 N: int, steps: int, simulated_steps: int, seconds: float, method: str, **optional) -> MCResult:
+    """The one constructor of :class:`MCResult`: the budget's settings, the prediction
+    ``lqg_constant + exact_value``, the rate of simulation, and the ``optional`` fields."""
+    p_transmit, p_attack = rates
+    return MCResult(
+        avg_cost=avg_cost, stderr=stderr, p_transmit=p_transmit, p_attack=p_attack,
+        predicted_cost=float(lqg_constant + exact_value), steps=steps, simulated_steps=int(simulated_steps),
+        seconds=seconds, steps_per_s=simulated_steps / max(seconds, 1e-12), env=run.env, batch=run.batch,
+        burn_in=run.burn_in, method=method, exact_value=exact_value, lqg_constant=lqg_constant, seed=run.seed, N=N,
+        **optional,
+    )

@@ -1,0 +1,145 @@
+"""The single-plant estimate: check the settings, predict exactly, choose the method, sample.
+
+``method="auto"`` runs importance sampling where the plain estimator is unreliable (its
+rare-state share is over 1%, or it would need ten times the steps of the best tilt for the same
+standard error), else ``fused``. The plain methods (``fused``, ``kernel``) draw the holding time
+from the pair's exact stationary law, so the scheduling game needs no burn-in; the closed loop
+additionally discards ``burn_in`` steps while the plant and the estimation errors settle. Each
+environment's time average is then an unbiased batch mean, and the standard error is that of
+the batch means.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import checks
+from ..errors import ConfigError
+from ..evaluate import (
+    PairEvaluation,
+    evaluate_pair,
+    rare_state_share,
+    untruncated_value,
+)
+from ..game import SchedulingGame
+from .common import Budget, MCResult, batch_mean, build_result
+from .fused import fused
+from .importance import choose_tilt, importance, importance_variance
+from .kernel import kernel, start_states
+
+__all__ = ["METHODS", "plant_monte_carlo"]
+
+METHODS = ("auto", "importance", "fused", "kernel")
+
+
+@dataclass(frozen=True)
+class _Prediction:
+    """The pair's exact analysis, as the estimators need it."""
+
+    exact: PairEvaluation
+    lqg_constant: float  # added on the closed loop
+    rare_state_share: float  # share of J~ from holding times expected < 30 visits in the budget
+    untruncated: float  # the prediction with the holding time uncapped (lqg_constant included)
+    transient: bool  # the closed loop runs a transient Kalman filter (system.P0)
+
+    @classmethod
+    def of(cls, game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, run: Budget) -> _Prediction:
+        exact = evaluate_pair(game, controller, attacker, eta=1.0)
+        closed = run.env == "closed_loop"
+        lqg = game.system.lqg_constant if closed else 0.0
+        return cls(exact=exact, lqg_constant=lqg,
+                   rare_state_share=rare_state_share(game, controller, attacker, run.measured, ev=exact),
+                   untruncated=untruncated_value(game, controller, attacker, ev=exact) + lqg,
+                   transient=closed and game.system.P0 is not None)
+
+    @property
+    def regenerative(self) -> bool:
+        """The chain returns to holding time 0 (importance sampling's cycles end)."""
+        return bool(self.exact.stationary[0] > 0)
+
+    def diagnostics(self) -> dict:
+        return {"rare_state_share": self.rare_state_share, "predicted_cost_untruncated": float(self.untruncated)}
+
+
+def plant_monte_carlo(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, *, env: str = "scheduling",
+                      T: int = 1_000_000, batch: int = 10_000, seed: int = 0, burn_in: int | None = None,
+                      start: str = "stationary", device: str = "cpu", method: str = "auto",
+                      tilt: float | None = None) -> MCResult:
+    """Average cost of ``(controller, attacker)`` over ``T`` steps on ``env`` (scheduling |
+    closed_loop), ``method`` as in :func:`dosrl.montecarlo.monte_carlo`."""
+    run = Budget.check(env, T, batch, burn_in, seed, device)
+    checks.choice("eval.method", method, list(METHODS))
+    tilt = checks.number("eval.tilt", tilt, 0.0, 1.0, low_open=True, allow_none=True)
+    if np.asarray(controller).ndim != 2:
+        raise ConfigError("Monte Carlo evaluation takes stationary [N, k] policies; a time-varying (finite-horizon) "
+                          "policy is evaluated exactly by python -m dosrl")
+    controller, attacker = np.asarray(controller, dtype=np.float64), np.asarray(attacker, dtype=np.float64)
+    pred = _Prediction.of(game, controller, attacker, run)
+    chosen, tilt = _choose_method(game, controller, attacker, pred, method, tilt)
+    if chosen == "importance":
+        res = importance(game, controller, attacker, run, pred.exact.value, pred.lqg_constant, tilt,
+                         **pred.diagnostics())
+    else:
+        res = _plain(game, controller, attacker, run, pred, chosen, start)
+    res.requested_method = method
+    return res
+
+
+def _choose_method(game, controller, attacker, pred: _Prediction, method: str, tilt: float | None):
+    """The method to run and its tilt (None but for importance sampling), refusing a method that
+    cannot run on this pair."""
+    if method == "auto":
+        # importance sampling where the plain estimator is unreliable: its rare-state share is
+        # over 1%, or (exact second moments, tilt 1 being the plain estimator) it would need ten
+        # times the steps for the standard error of the best tilt
+        method = "fused"
+        if pred.regenerative and not pred.transient:
+            tilt = choose_tilt(game, controller, attacker, pred.exact.value) if tilt is None else tilt
+            var, _ = importance_variance(game, controller, attacker, pred.exact.value, [1.0, tilt])
+            if pred.rare_state_share > 0.01 or var[0] > 10.0 * var[1]:
+                method = "importance"
+        if method != "importance":
+            tilt = None
+    if method == "importance":
+        if pred.transient:
+            raise ConfigError("eval.method=importance runs the steady-state filter: the transient Kalman filter of "
+                              "system.P0 needs eval.method=kernel")
+        if not pred.regenerative:
+            raise ConfigError("eval.method=importance needs a pair whose holding time returns to 0: this one never "
+                              "transmits successfully from some state on; use eval.method=fused")
+    elif tilt is not None:
+        raise ConfigError(f"eval.tilt = {tilt} is a setting of eval.method=importance or auto (the method is "
+                          f"{method}): leave it null")
+    return method, tilt
+
+
+def _plain(game, controller, attacker, run: Budget, pred: _Prediction, method: str, start: str) -> MCResult:
+    """The plain estimate (``fused`` or ``kernel``) from ``start`` holding times, its batch-mean
+    standard error, and a warning where the heavy tail makes it unreliable."""
+    tau = start_states(pred.exact.stationary, run, start)
+    t0 = time.perf_counter()
+    if method == "fused" and pred.transient:
+        # the fused closed loop applies the steady gains; a transient filter needs the kernels
+        # (stacklevel: the caller of dosrl.montecarlo.monte_carlo)
+        warnings.warn("eval.method=fused cannot run the transient Kalman filter of system.P0: running "
+                      "eval.method=kernel instead (recorded as 'method' in eval.json)", stacklevel=4)
+        method = "kernel"
+    total, rates = (fused if method == "fused" else kernel)(game, controller, attacker, run, tau)
+    seconds = time.perf_counter() - t0
+    avg, stderr = batch_mean(total, run)
+    rare = pred.rare_state_share
+    if rare > 0.01:
+        warnings.warn(
+            f"{100 * rare:.1f}% of the exact value comes from holding times expected to be visited fewer than "
+            f"30 times in {run.measured} steps: the Monte Carlo average will typically fall short of the prediction "
+            "and its standard error understates the error (costs grow like rho(A)^(2 tau)); raise eval.T",
+            stacklevel=4,
+        )
+    return build_result(run, avg_cost=avg, stderr=stderr, rates=rates, exact_value=pred.exact.value,
+                        lqg_constant=pred.lqg_constant, N=game.N, steps=run.measured,
+                        simulated_steps=run.simulated, seconds=seconds, method=method, reliable=bool(rare <= 0.01),
+                        **pred.diagnostics())
