@@ -90,7 +90,7 @@ def test_network_reproduces_the_figures_before_the_split(net, env):
 
 def test_one_dispatcher_for_both_kinds_of_game(net, plant):
     game, x, y = net
-    settings = dict(T=4000, batch=100, seed=2)
+    settings = {"T": 4000, "batch": 100, "seed": 2}
     direct = network_monte_carlo(game, x, y, **settings).as_dict()
     for fn in (monte_carlo, dosrl.monte_carlo):
         via = fn(game, x, y, method="kernel", **settings)

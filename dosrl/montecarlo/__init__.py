@@ -16,7 +16,7 @@ methods sample the same law:
 else ``fused`` (:mod:`.plant`). A network game is simulated by its environments' kernels
 (:mod:`.network`). ``T`` steps are spread over ``batch`` independent environments of
 ``ceil(T / batch)`` steps each; the tests check the methods against each other and against the
-exact predictions.
+exact predictions. The estimators and their start-up bias: ``docs/evaluation.md``.
 """
 
 from __future__ import annotations
