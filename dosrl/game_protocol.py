@@ -61,11 +61,6 @@ class PairEvaluation:
         return (f"PairEvaluation(value = {self.value:.6g}, p_transmit = {_rate(self.p_transmit)}, "
                 f"p_attack = {_rate(self.p_attack)}, N = {self.stationary.shape[0]})")
 
-    def __iter__(self):
-        # unpacks as ``(value, relative_values)``, the form a network game's evaluation had
-        # (``value, _ = game.evaluate_pair(x, y)``) before it returned this class
-        return iter((self.value, self.relative_values))
-
 
 @dataclass(frozen=True, repr=False)
 class BestResponse:

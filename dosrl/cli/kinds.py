@@ -22,12 +22,6 @@ from .report import format_eval, format_report, write_levels_figure
 __all__ = ["Kind", "PLANT", "NETWORK", "kind_of"]
 
 
-def _mc_kwargs(ev_cfg: dict, device: str) -> dict:
-    """The ``eval`` settings every Monte Carlo run takes."""
-    return dict(env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000), batch=ev_cfg.get("batch", 10_000),
-                seed=int(ev_cfg.get("seed", 0)), burn_in=ev_cfg.get("burn_in"), device=device)
-
-
 class Kind:
     """One plant's holding-time game (:class:`~dosrl.game.SchedulingGame`)."""
 
@@ -51,21 +45,25 @@ class Kind:
 
     def monte_carlo(self, game: Game, x: np.ndarray, y: np.ndarray, ev_cfg: dict, device: str) -> dict:
         """The Monte Carlo estimate with its exact predictions: the game's share of ``eval.json``."""
-        from ..montecarlo import monte_carlo
+        from ..montecarlo import monte_carlo  # one dispatcher for every game
 
-        res = monte_carlo(game, x, y, **_mc_kwargs(ev_cfg, device), method=str(ev_cfg.get("method") or "auto"),
-                          tilt=ev_cfg.get("tilt"))
-        out = res.as_dict()
-        out.update({
-            "exact_value": evaluate_pair(game, x, y, eta=1.0).value,
-            "seed": int(ev_cfg.get("seed", 0)),
-            "N": game.N,
-            "z_score": (res.avg_cost - res.predicted_cost) / res.stderr if res.stderr > 0 else None,
+        method = str(ev_cfg.get("method") or "auto")
+        res = monte_carlo(game, x, y, env=str(ev_cfg.get("env", "scheduling")), T=ev_cfg.get("T", 1_000_000),
+                          batch=ev_cfg.get("batch", 10_000), seed=int(ev_cfg.get("seed", 0)),
+                          burn_in=ev_cfg.get("burn_in"), device=device, method=method, tilt=ev_cfg.get("tilt"))
+        return {**res.as_dict(), **self.mc_extra(res, method)}
+
+    def mc_extra(self, res, method: str) -> dict:
+        """What ``eval.json`` adds to the estimator's own fields."""
+        return {
+            "exact_value": res.exact_value,
+            "seed": res.seed,
+            "N": res.N,
+            "z_score": res.z_score,
             # the closed loop does not cap the holding time: its exact prediction is the untruncated one
             "z_score_untruncated": ((res.avg_cost - res.predicted_cost_untruncated) / res.stderr
                                     if res.stderr > 0 and res.env == "closed_loop" else None),
-        })
-        return out
+        }
 
 
 class NetworkKind(Kind):
@@ -91,16 +89,8 @@ class NetworkKind(Kind):
             raise ConfigError("eval.attacker=q_learning is for single-plant games; for a network use policy or "
                               "best_response")
 
-    def monte_carlo(self, game, x, y, ev_cfg, device) -> dict:
-        from ..montecarlo import network_monte_carlo
-
-        method = str(ev_cfg.get("method") or "auto")
-        if method not in ("auto", "kernel"):
-            raise ConfigError(f"eval.method = {ev_cfg.get('method')!r}: a network game is simulated by its "
-                              "environments' kernels (eval.method=auto or kernel)")
-        out = network_monte_carlo(game, x, y, **_mc_kwargs(ev_cfg, device))
-        out["requested_method"] = method
-        return out
+    def mc_extra(self, res, method: str) -> dict:
+        return {"requested_method": method}
 
 
 PLANT, NETWORK = Kind(), NetworkKind()

@@ -1,0 +1,69 @@
+"""Monte Carlo evaluation of a tabular policy pair on either environment, with exact predictions.
+
+:func:`monte_carlo` takes a single-plant :class:`~dosrl.game.SchedulingGame` or a
+:class:`~dosrl.network.NetworkGame` and returns an :class:`MCResult`. On one plant three
+methods sample the same law:
+
+* ``method="kernel"`` (:mod:`.kernel`) calls the environments' own step kernels on raw tensors:
+  three uniforms per step (controller, attacker, channel);
+* ``method="fused"`` (:mod:`.fused`, 3-5x faster) draws each step's whole outcome with one
+  uniform by Walker's alias method, and on the closed loop with steady gains applies the plant,
+  filter and controller update as one block-linear map given the arrival;
+* ``method="importance"`` (:mod:`.importance`): regenerative importance sampling, the channel's
+  arrival probabilities scaled by a ``tilt`` that minimises the estimator's exact variance.
+
+``method="auto"`` (the default) runs ``importance`` where the plain estimator is unreliable,
+else ``fused`` (:mod:`.plant`). A network game is simulated by its environments' kernels
+(:mod:`.network`). ``T`` steps are spread over ``batch`` independent environments of
+``ceil(T / batch)`` steps each; the tests check the methods against each other and against the
+exact predictions. The estimators and their start-up bias: ``docs/evaluation.md``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..network import NetworkGame
+from .common import DEFAULT_BURN_IN, MCResult
+from .importance import choose_tilt, importance_variance
+from .network import network_monte_carlo
+from .plant import METHODS, plant_monte_carlo
+
+__all__ = [
+    "DEFAULT_BURN_IN",
+    "METHODS",
+    "MCResult",
+    "choose_tilt",
+    "importance_variance",
+    "monte_carlo",
+    "network_monte_carlo",
+]
+
+
+def monte_carlo(game, controller: np.ndarray, attacker: np.ndarray, **settings) -> MCResult:
+    """Average cost of the stationary pair ``(controller, attacker)`` over ``T`` steps, with its
+    exact prediction.
+
+    ``settings`` (the ``eval`` group): ``env`` (scheduling | closed_loop), ``T``, ``batch``,
+    ``seed``, ``burn_in`` (None: :data:`DEFAULT_BURN_IN`), ``device``, and on a single plant
+    ``start`` (``"stationary"``, else all holding times 0), ``method`` (:data:`METHODS`:
+    ``auto``, importance sampling where the plain estimator's tail diagnostic says it is
+    unreliable, else ``fused``; ``importance``, regenerative, the channel tilted by ``tilt``,
+    chosen to minimise the estimator's exact variance when None; ``fused``; ``kernel``) and
+    ``tilt``. A network game runs :func:`network_monte_carlo` (``method`` auto or kernel).
+    """
+    if not isinstance(game, NetworkGame):
+        return plant_monte_carlo(game, controller, attacker, **settings)
+    method = settings.pop("method", "auto")
+    if method not in ("auto", "kernel"):
+        raise ConfigError(f"eval.method = {method!r}: a network game is simulated by its environments' kernels "
+                          "(eval.method=auto or kernel)")
+    for name, single_plant in (("tilt", None), ("start", "stationary")):
+        if settings.get(name, single_plant) != single_plant:
+            raise ConfigError(f"eval.{name} = {settings[name]!r} is a setting of single-plant games: a network game "
+                              f"runs {name} = {single_plant!r}")
+        settings.pop(name, None)
+    res = network_monte_carlo(game, controller, attacker, **settings)
+    res.requested_method = method
+    return res
