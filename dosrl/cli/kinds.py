@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..evaluate import evaluate_pair
 from ..game_protocol import Game
 from ..network import NetworkGame
 from .network import format_network_eval, format_network_report, write_network_files
