@@ -44,7 +44,7 @@ def fit(family_game, seed: int, steps: int, points: int, changes: dict) -> dict:
     """Fit the learner's network to the exact ``Q*``; NashConv / ``J~`` at ``points`` even steps."""
     game, sol = family_game.game, family_game.solution
     learner = build("minimax_dqn", game, seed, changes)
-    m, n = learner.shape
+    _, m, n = learner.shape
     Q = torch.from_numpy(game.shapley(sol.relative_values, 1.0)).reshape(game.N, m * n)
     tau = torch.arange(game.N)
     cells = TensorDict({"tau": tau, "target": Q, "weight": torch.ones(game.N, m * n)}, batch_size=[game.N])

@@ -40,6 +40,7 @@ from scipy.sparse.linalg import gmres, spsolve
 from . import matrix_game
 
 __all__ = [
+    "objective_eta",
     "TabularGame",
     "GameSolution",
     "chain_values",
@@ -67,6 +68,12 @@ def _mask(name: str, mask, shape) -> np.ndarray | None:
     if np.any((count != 1) & (count != shape[1])):
         raise ValueError(f"{name}: at every state a player has all its actions or exactly one")
     return None if mask.all() else mask
+
+
+def objective_eta(objective: str, eta: float) -> float:
+    """The ``eta`` of an objective's Bellman equation (1): 1 for the average cost, ``eta`` for any
+    discounted form. The one place that says so, for the games and the learners alike."""
+    return 1.0 if objective == "average" else float(eta)
 
 
 @dataclass(repr=False)

@@ -9,7 +9,7 @@ import torch
 
 from dosrl.config import build_model
 from dosrl.evaluate import thresholds
-from dosrl.solvers.learning import OnPolicyLevel
+from dosrl.solvers.level import OnPolicyLevel
 from dosrl.solvers.nash_q import NashQ, NashQSettings
 from dosrl.system import spectral_radius
 

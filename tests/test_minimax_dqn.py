@@ -2,12 +2,15 @@
 
 import json
 import math
+import warnings
+from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 
 from dosrl import matrix_game
+from dosrl.checkpoint import load_checkpoint
 from dosrl.envs import SchedulingGameEnv
 from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
@@ -176,7 +179,10 @@ def test_checkpoint_round_trip_and_resume(easy_game):
     light = b.state_dict()
     light.pop("buffer")
     d = MinimaxDQN(SchedulingGameEnv(easy_game, seed=5), s_full)
-    d.load_state_dict(light)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        d.load_state_dict(light)
+    assert len(caught) == 1 and "solver.checkpoint_buffer=true" in str(caught[0].message)
     updates = d.target_updates
     while d.env_steps < s_full.steps:
         d.update()
@@ -224,6 +230,27 @@ def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
     assert not (tmp_path / "refused").exists()
 
 
+def test_default_checkpoint_is_small_and_its_resume_warns_once(tmp_path):
+    """The default checkpoint holds no replay buffer (at the default buffer_size of 4M
+    transitions the buffer alone is ~270 MB); resuming from it refills the buffer, says so once
+    and trains on."""
+    args = ("solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.warmup_steps=20480", "solver.eval_every=30720",
+            "solver.progress=false")
+    proc = run_dosrl(tmp_path, *args, "solver.steps=61440")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["grad_steps"] > 0
+    ckpt = Path(summary["checkpoint"])
+    assert ckpt.stat().st_size < 20 * 2**20
+    state = load_checkpoint(ckpt)["state"]["learner"]
+    assert "buffer" not in state and {"loss_module", "optimizer", "settings"} <= set(state)
+    proc = run_dosrl(tmp_path, *args, "solver.steps=92160", f"solver.resume={ckpt}", run="resumed")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stderr.count("solver.checkpoint_buffer=true") == 1, proc.stderr[-2000:]
+    resumed = json.loads((tmp_path / "resumed" / "summary.json").read_text())
+    assert resumed["env_steps"] == 92160 and resumed["grad_steps"] > summary["grad_steps"]
+
+
 def test_linear_fourier_features_resolve_deep_holding_times():
     N = 2000
     tau = torch.tensor([1000, 1010])
@@ -241,7 +268,7 @@ def test_linear_fourier_features_resolve_deep_holding_times():
 def test_gradient_steps_fit_given_cell_targets(easy_game):
     """The regression alone, on fixed targets: the loss falls and the decoded Q approaches them."""
     learner = MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL, fourier_linear=4))
-    N, (m, n) = learner.N, learner.shape
+    N, m, n = learner.shape
     tau = torch.arange(N)
     target = (10.0 + 3.0 * tau.double())[:, None] + torch.tensor([0.0, 1.0, 2.0, -1.0], dtype=torch.float64)
     cells = TensorDict({"tau": tau, "target": target, "weight": torch.ones(N, m * n)}, batch_size=[N])

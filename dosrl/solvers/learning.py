@@ -1,6 +1,7 @@
 """What the model-free learners share: the :class:`Learner` protocol one training loop drives,
-settings read from a plain mapping and checked at the door, exploration schedules, sampling of
-mixed strategies, exploring restarts and the batch-averaged stochastic-approximation step.
+settings read from a plain mapping and checked at the door, :class:`SamplingLearner` (the setup
+and the exploration schedule every sampling learner starts from), sampling of mixed strategies,
+exploring restarts and the batch-averaged stochastic-approximation step.
 
 Nothing here knows the game: learners see the environment only through its
 :class:`~dosrl.envs.TransitionSampler` (state and action counts, action masks, sampled steps).
@@ -9,7 +10,6 @@ Nothing here knows the game: learners see the environment only through its
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from typing import Protocol, runtime_checkable
 
@@ -19,20 +19,20 @@ import torch
 from .. import checks
 from ..errors import ConfigError
 from ..policies import cdf_table, inverse_cdf
+from ..stochastic_game import objective_eta
 
 __all__ = [
     "Learner",
     "LearnerSettings",
+    "SamplingLearner",
+    "state_shape",
     "linear_epsilon",
     "sample_actions",
     "play_step",
     "exploring_restarts",
     "averaged_update",
     "forced_from_masks",
-    "tabular_state",
-    "restore_tabular_state",
     "check_table_memory",
-    "OnPolicyLevel",
 ]
 
 
@@ -109,6 +109,59 @@ class LearnerSettings:
             k for k in sorted(here) if k not in saved and k not in self.RESUMABLE]
 
 
+def state_shape(sampler) -> tuple[int, ...]:
+    """The shape of the holding-time vector a sampler's state index stands for (one holding
+    time where the sampler does not say)."""
+    return tuple(getattr(sampler, "state_shape", (sampler.n_states,)))
+
+
+class SamplingLearner:
+    """What every sampling learner starts with, written once: its settings (checked), the
+    environment's :class:`~dosrl.envs.TransitionSampler`, the device, the game's shape
+    ``(states, controller actions, attacker actions)`` and the state shape behind the state
+    index, the objective's ``eta`` (:func:`~dosrl.stochastic_game.objective_eta`), its own
+    generator, the epsilon schedule and the checkpoint entries every one of them saves."""
+
+    settings: LearnerSettings
+    env_steps: int  # environment steps taken so far (all parallel environments together)
+
+    def _setup(self, env, settings: LearnerSettings, device, sampler=None) -> tuple[int, int, int]:
+        """Set up from the environment alone (or the ``sampler`` of it already built); returns
+        ``(N, m, n)``, also kept as :attr:`shape`."""
+        self.settings = s = settings.validate()
+        self.sampler = env.transition_sampler() if sampler is None else sampler
+        self.device = torch.device(device)
+        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
+        self.shape = (N, m, n)
+        self.state_shape = state_shape(self.sampler)
+        self.eta = objective_eta(s.objective, s.eta)
+        self.gen = torch.Generator(device=self.device).manual_seed(int(s.seed))
+        self.env_steps = 0
+        return N, m, n
+
+    def epsilon(self) -> float:
+        """The exploration rate now (:func:`linear_epsilon` over the env steps taken)."""
+        s = self.settings
+        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
+
+    def common_state(self) -> dict:
+        """The checkpoint entries every sampling learner shares: where its environments are, how
+        far it has come, both generators, its settings and the game's shape."""
+        return {"tau": self.tau.cpu().clone(), "env_steps": self.env_steps, "rng": self.gen.get_state(),
+                "env_rng": self.sampler.rng_state(), "settings": self.settings.as_dict(),
+                "shape": tuple(self.shape)}
+
+    def restore_common_state(self, state: dict, name: str) -> None:
+        """Restore :meth:`common_state`'s entries, refusing a state learned on another game shape."""
+        if tuple(state["shape"]) != self.shape:
+            raise ValueError(f"the {name} state was learned on a game of shape {tuple(state['shape'])}, "
+                             f"not {self.shape}")
+        self.tau = state["tau"].to(self.device)
+        self.env_steps = int(state["env_steps"])
+        self.gen.set_state(state["rng"])
+        self.sampler.set_rng_state(state["env_rng"])
+
+
 def linear_epsilon(start: float, end: float, decay_steps: int, steps: int) -> float:
     """Exploration rate decaying linearly from ``start`` to ``end`` over ``decay_steps`` (GLIE)."""
     return start + min(1.0, steps / decay_steps) * (end - start)
@@ -162,102 +215,6 @@ def averaged_update(values: torch.Tensor, counts: torch.Tensor, idx: torch.Tenso
     return torch.where(k > 0, values + beta * (total / k.clamp(min=1.0) - values), values)
 
 
-class OnPolicyLevel:
-    """The average cost ``J`` of the pair being learned, measured on environments that play it
-    as it stands (no exploration, no restarts): the level of the average-cost targets.
-
-    Relative value iteration takes its level from ``V(0)``, which is right only once values have
-    propagated around the whole renewal cycle; at holding times in the hundreds that takes far
-    longer than a run, and a level that is off by a few percent moves every threshold. Here the
-    level is the renewal-reward ratio of the cycles these environments complete (from one
-    arrival at holding time 0 to the next): total cost over total length, each sum weighted
-    exponentially with a horizon of ``cycles`` observed mean return times (so it adapts to the
-    game's cycles, and forgets the pair's past), trusted once twice that horizon has passed.
-    Whole cycles make it unbiased however the environments are phased (a time average over
-    environments in step would oscillate with their cycle); the first, partial cycle of each
-    environment is not counted. Everything comes from observed costs and arrivals."""
-
-    def __init__(self, n_envs: int, device="cpu", cycles: float = 4.0, min_horizon: float = 100.0):
-        self.cycles, self.min_horizon = float(cycles), float(min_horizon)
-        self.cycle_cost = torch.zeros(n_envs, dtype=torch.float64, device=device)
-        self.cycle_len = torch.zeros(n_envs, dtype=torch.float64, device=device)
-        self.started = torch.zeros(n_envs, dtype=torch.bool, device=device)  # has arrived at 0 once
-        self.weighted = [0.0, 0.0, 0.0]  # completed cycles' cost, length and count, weighted
-        self.iterations = 0
-        self.horizon = self.min_horizon
-
-    @classmethod
-    def in_batch(cls, tau: torch.Tensor, fraction: float, n_states: int, gen: torch.Generator) -> "OnPolicyLevel":
-        """The level measured by the last ``int(fraction * batch)`` environments of ``tau``
-        (whose holding times are staggered over ``0..n_states-1`` in place); ``explores`` marks
-        the others, which explore and restart as before."""
-        B = tau.shape[0]
-        level = cls(int(B * fraction), tau.device)
-        level.explores = torch.arange(B, device=tau.device) < B - level.n_envs
-        tau[~level.explores] = torch.randint(0, n_states, (level.n_envs,), generator=gen, device=tau.device)
-        return level
-
-    @property
-    def n_envs(self) -> int:
-        return self.cycle_cost.shape[0]
-
-    def exploration(self, eps):
-        """The batch's exploration rates with the level environments' set to 0."""
-        return torch.where(self.explores, eps, 0.0) if self.n_envs else eps
-
-    def advance(self, cost: torch.Tensor, tau_next: torch.Tensor, restarted: torch.Tensor,
-                restart: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observe the level environments' step, and undo their exploring restarts: the batch's
-        next holding times and restart flags."""
-        if not self.n_envs:
-            return restarted, restart
-        self.observe(cost[~self.explores], tau_next[~self.explores])
-        return torch.where(self.explores, restarted, tau_next), restart & self.explores
-
-    @property
-    def return_time(self) -> float:
-        """Observed mean length of a cycle, from arrival to arrival at holding time 0."""
-        _, length, count = self.weighted
-        return length / count if count > 0 else math.inf
-
-    @property
-    def level(self) -> float | None:
-        cost, length, _ = self.weighted
-        return cost / length if length > 0 else None
-
-    @property
-    def ready(self) -> bool:
-        return self.iterations > 2 * self.horizon and self.weighted[2] >= 10.0
-
-    def observe(self, cost: torch.Tensor, tau_next: torch.Tensor) -> None:
-        """One step of the level environments: their costs and next holding times."""
-        self.cycle_cost += cost
-        self.cycle_len += 1.0
-        arrived = tau_next == 0
-        done = arrived & self.started
-        keep = 1.0 - 1.0 / self.horizon
-        step = (float(self.cycle_cost[done].sum()), float(self.cycle_len[done].sum()), float(done.sum()))
-        self.weighted = [keep * w + v for w, v in zip(self.weighted, step)]
-        self.cycle_cost[arrived] = 0.0
-        self.cycle_len[arrived] = 0.0
-        self.started |= arrived
-        self.iterations += 1
-        ret = self.return_time
-        self.horizon = max(self.min_horizon, self.cycles * ret) if math.isfinite(ret) else self.min_horizon
-
-    def state_dict(self) -> dict:
-        return {"weighted": list(self.weighted), "iterations": self.iterations, "horizon": self.horizon,
-                "cycle_cost": self.cycle_cost.cpu().clone(), "cycle_len": self.cycle_len.cpu().clone(),
-                "started": self.started.cpu().clone()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.weighted = [float(v) for v in state["weighted"]]
-        self.iterations, self.horizon = int(state["iterations"]), float(state["horizon"])
-        dev = self.cycle_cost.device
-        self.cycle_cost, self.cycle_len = state["cycle_cost"].to(dev), state["cycle_len"].to(dev)
-        self.started = state["started"].to(dev)
-
-
 def forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | None:
     """The forced pair at the last state read off the action masks the players observe, or None."""
     if mc.stride(0) == 0 and ma.stride(0) == 0:  # one row for every state (a product space's view)
@@ -270,25 +227,6 @@ def forced_from_masks(mc: torch.Tensor, ma: torch.Tensor) -> tuple[int, int] | N
     if restricted != [mc.shape[0] - 1] or int(mc[-1].sum()) != 1 or int(ma[-1].sum()) != 1:
         raise ConfigError("the learners support action masks that force one action per player in the last state only")
     return int(mc[-1].nonzero()), int(ma[-1].nonzero())
-
-
-def tabular_state(learner) -> dict:
-    """The checkpoint entries every tabular learner shares: where its environments are, how far
-    it has come, both generators, its settings and the game's shape."""
-    return {"tau": learner.tau.cpu().clone(), "env_steps": learner.env_steps, "rng": learner.gen.get_state(),
-            "env_rng": learner.sampler.rng_state(), "settings": learner.settings.as_dict(),
-            "shape": tuple(learner.shape)}
-
-
-def restore_tabular_state(learner, state: dict, name: str) -> None:
-    """Restore :func:`tabular_state`'s entries, refusing a state learned on another game shape."""
-    if tuple(state["shape"]) != learner.shape:
-        raise ValueError(f"the {name} state was learned on a game of shape {tuple(state['shape'])}, "
-                         f"not {learner.shape}")
-    learner.tau = state["tau"].to(learner.device)
-    learner.env_steps = int(state["env_steps"])
-    learner.gen.set_state(state["rng"])
-    learner.sampler.set_rng_state(state["env_rng"])
 
 
 def memory_bytes() -> int:

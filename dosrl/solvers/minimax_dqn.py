@@ -62,6 +62,7 @@ them).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,13 +79,13 @@ from .. import checks, matrix_game
 from ..errors import ConfigError
 from .learning import (
     LearnerSettings,
-    OnPolicyLevel,
+    SamplingLearner,
     check_table_memory,
     exploring_restarts,
     forced_from_masks,
-    linear_epsilon,
     sample_actions,
 )
+from .level import OnPolicyLevel
 
 __all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "StateCoding", "features", "retrace_returns"]
 
@@ -94,6 +95,9 @@ REGRESSIONS = ("cells", "minibatch")
 # working set, recomputed at every target update
 MATRIX_BYTES_PER_CELL = 8 * 16
 RHO_PRIOR = 10.0  # pseudo-samples of the target network's Q'(0, a) in the estimate of rho
+NO_BUFFER_WARNING = ("this minimax-DQN checkpoint holds no replay buffer: the resumed run refills it from empty, so it "
+                     "does not continue exactly as the saved run would have; an exact resume needs a checkpoint "
+                     "saved with solver.checkpoint_buffer=true")
 
 
 @dataclass
@@ -151,6 +155,11 @@ class DQNSettings(LearnerSettings):
             raise ConfigError(f"solver.buffer_size = {self.buffer_size} must hold at least two steps of all "
                               f"solver.n_envs = {self.n_envs} environments (>= {2 * self.n_envs})")
         return self
+
+    @property
+    def objective(self) -> str:
+        """The objective the variant learns: ``discounted``, or the average cost (``double`` too)."""
+        return "discounted" if self.variant == "discounted" else "average"
 
 
 def features(tau: torch.Tensor, N: int, k: int, k_linear: int = 0) -> torch.Tensor:
@@ -291,32 +300,27 @@ class MinimaxQLoss(LossModule):
         return TensorDict({"loss": loss}, batch_size=[])
 
 
-class MinimaxDQN:
+class MinimaxDQN(SamplingLearner):
     """The learner, built from the environment alone (its model-free transition sampler)."""
 
     def __init__(self, env, settings: DQNSettings, device="cpu"):
-        self.settings = s = settings.validate()
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
-        self.N, self.shape = N, (m, n)
+        N, m, n = self._setup(env, settings, device)
+        s = self.settings
+        self.N = N
         self.forced = forced_from_masks(*self.sampler.masks())
-        self.eta = s.eta if s.variant == "discounted" else 1.0
         # a spread of exploration rates: exploring environments cover the cells, the others give
         # long traces (exploratory actions cut the Retrace traces)
         self.eps_power = 1.0 + s.eps_alpha * torch.linspace(0.0, 1.0, s.n_envs, dtype=torch.float64, device=self.device)
         torch.manual_seed(s.seed)
         check_table_memory("solver=minimax_dqn", N, m, n, MATRIX_BYTES_PER_CELL)
-        self.coding = StateCoding(getattr(self.sampler, "state_shape", (N,)), s.fourier, self.device,
-                                  s.fourier_linear)
+        self.coding = StateCoding(self.state_shape, s.fourier, self.device, s.fourier_linear)
         mlp = MLP(in_features=self.coding.in_features, out_features=m * n, depth=s.depth, num_cells=s.hidden,
                   activation_class=nn.SiLU, device=self.device)
         self.network = TensorDictModule(mlp, in_keys=["features"], out_keys=["q_normalised"])
         self.scale = BucketScale(self.coding.N, s.buckets).to(self.device)
-        self.loss = MinimaxQLoss(self.network, self.scale, self.shape, s, self.coding)
+        self.loss = MinimaxQLoss(self.network, self.scale, (m, n), s, self.coding)
         self.updater = HardUpdate(self.loss, value_network_update_interval=1)  # one copy per call
         self.optim = torch.optim.Adam(self.loss.value_network_params.values(True, True), lr=s.lr)
-        self.gen = torch.Generator(device=self.device).manual_seed(s.seed)
         self.buffer_gen = torch.Generator(device=self.device).manual_seed(s.seed + 1)
         # time-major [T, n_envs]: each column is one environment's trajectory, cut at restarts
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(s.buffer_size // s.n_envs * s.n_envs, device=self.device,
@@ -326,7 +330,6 @@ class MinimaxDQN:
         # the last environments play the behaviour pair unexplored and unrestarted: they measure
         # the average-cost level (OnPolicyLevel), staggered over the holding times
         self.level = OnPolicyLevel.in_batch(self.tau, s.level_fraction if self.eta == 1.0 else 0.0, N, self.gen)
-        self.env_steps = 0
         self.grad_steps = 0
         self.rows = 0  # time rows written to the replay buffer
         self.target_updates = 0
@@ -405,13 +408,9 @@ class MinimaxDQN:
         v = float(self.tables()[0][0])
         return (2.0 - self.settings.eta) * v if self.settings.variant == "discounted" else v
 
-    def epsilon(self) -> float:
-        s = self.settings
-        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
-
     def behaviour_prob(self, tau, a_c, a_a, eps: torch.Tensor) -> torch.Tensor:
         """``mu(a_c, a_a | tau)`` of the epsilon-mixed behaviour pair (1 where the pair is forced)."""
-        m, n = self.shape
+        _, m, n = self.shape
         p = ((1 - eps) * self.x[tau, a_c] + eps / m) * ((1 - eps) * self.y[tau, a_a] + eps / n)
         if self.forced is not None:
             p = torch.where(tau == self.N - 1, torch.ones_like(p), p)
@@ -424,7 +423,7 @@ class MinimaxDQN:
         V'(0)`` from the buffer's transitions out of 0."""
         if self.level.ready:
             return float(self.level.level)
-        m, n = self.shape
+        _, m, n = self.shape
         at0 = (data["tau"] == 0).nonzero(as_tuple=True)  # select first: a few % of the buffer
         cell = data["a_c"][at0] * n + data["a_a"][at0]
         y1 = data["cost"][at0] + self.eta * self.Vt[data["tau_next"][at0]]
@@ -476,7 +475,7 @@ class MinimaxDQN:
         network's input is discrete, so least squares over all stored targets equals
         count-weighted least squares on these means: the whole buffer enters every gradient step,
         without minibatch noise, at the cost of one forward pass per visited state."""
-        m, n = self.shape
+        _, m, n = self.shape
         idx = (tau * m + a_c) * n + a_a
         cnt = torch.bincount(idx, minlength=self.N * m * n).double().view(self.N, m * n)
         tot = torch.zeros(self.N * m * n, dtype=torch.float64, device=self.device).index_add_(0, idx, target)
@@ -537,14 +536,10 @@ class MinimaxDQN:
         return {
             "loss_module": {k: v.cpu().clone() for k, v in self.loss.state_dict().items()},
             "optimizer": self.optim.state_dict(),
-            "tau": self.tau.cpu().clone(),
-            "env_steps": self.env_steps,
             "grad_steps": self.grad_steps,
             "target_updates": self.target_updates,
             "rho": self.rho,
             "level": self.level.state_dict(),
-            "rng": self.gen.get_state(),
-            "env_rng": self.sampler.rng_state(),
             "buffer": self.buffer.state_dict(),
             "rows": self.rows,
             "buffer_rng": self.buffer_gen.get_state(),
@@ -554,13 +549,11 @@ class MinimaxDQN:
             "Q_avg": None if self.Q_avg is None else self.Q_avg.cpu().clone(),
             # plain tensors only: checkpoints are loaded with torch.load(weights_only=True)
             "cells": None if self.cells is None else {k: v.cpu().clone() for k, v in self.cells.items()},
-            "settings": self.settings.as_dict(),
-            "shape": (self.N, *self.shape),
+            **self.common_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if tuple(state["shape"]) != (self.N, *self.shape):
-            raise ValueError(f"the minimax-DQN state was learned on a game of shape {tuple(state['shape'])}")
+        self.restore_common_state(state, "minimax-DQN")
         own = self.loss.state_dict(keep_vars=True)
         if set(own) != set(state["loss_module"]):
             raise ValueError("the minimax-DQN checkpoint does not match this network's architecture")
@@ -568,17 +561,15 @@ class MinimaxDQN:
             for k, v in state["loss_module"].items():
                 own[k].copy_(v)
         self.optim.load_state_dict(state["optimizer"])
-        self.tau = state["tau"].to(self.device)
-        self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
+        self.grad_steps = int(state["grad_steps"])
         self.target_updates, self.rho = int(state["target_updates"]), float(state["rho"])
         self.level.load_state_dict(state["level"])
-        self.gen.set_state(state["rng"])
-        self.sampler.set_rng_state(state["env_rng"])
         if "buffer" in state:
             self.buffer.load_state_dict(state["buffer"])
             self.buffer_gen.set_state(state["buffer_rng"])
             self.rows = int(state["rows"])
         else:  # saved without its buffer: refill from empty (the cell means carry on until then)
+            warnings.warn(NO_BUFFER_WARNING, stacklevel=2)
             self.rows = 0
         if "torch_rng" in state:
             torch.set_rng_state(state["torch_rng"])

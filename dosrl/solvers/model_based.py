@@ -40,14 +40,7 @@ import scipy.sparse as sp
 import torch
 
 from .. import checks, stochastic_game
-from .learning import (
-    LearnerSettings,
-    exploring_restarts,
-    linear_epsilon,
-    play_step,
-    restore_tabular_state,
-    tabular_state,
-)
+from .learning import LearnerSettings, SamplingLearner, exploring_restarts, play_step
 
 __all__ = ["ModelBasedSettings", "ModelBased", "OBJECTIVES"]
 
@@ -83,7 +76,7 @@ class ModelBasedSettings(LearnerSettings):
         return self
 
 
-class ModelBased:
+class ModelBased(SamplingLearner):
     """The learner: counts from sampled transitions, exact solves of the estimate."""
 
     # Shapley residual of the estimate's solves: far below the estimation error, and above the
@@ -91,21 +84,15 @@ class ModelBased:
     TOL = 1e-9
 
     def __init__(self, env, settings: ModelBasedSettings, device="cpu"):
-        self.settings = s = settings.validate()
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        S, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
-        self.shape = (S, m, n)
+        S, m, n = self._setup(env, settings, device)
+        s = self.settings
         self.masks = tuple(mk.cpu().numpy() for mk in self.sampler.masks())
-        self.eta = 1.0 if s.objective == "average" else s.eta
         # the model: sorted unique keys cell * S + s' with their counts and summed costs
         self.keys = np.empty(0, dtype=np.int64)
         self.counts = np.empty(0)
         self.cost_sum = np.empty(0)
         self._pending: list[tuple[torch.Tensor, torch.Tensor]] = []
-        self.gen = torch.Generator(device=self.device).manual_seed(int(s.seed))
         self.tau = torch.randint(0, S, (s.n_envs,), generator=self.gen, device=self.device)
-        self.env_steps = 0
         self.solves = 0
         self.next_solve = s.solve_every
         # before the first solve: uniform play over the allowed actions, value unknown
@@ -245,10 +232,6 @@ class ModelBased:
         """The estimated game's value (``J~``, or ``(1 - eta) V_eta(0)``)."""
         return self.value
 
-    def epsilon(self) -> float:
-        s = self.settings
-        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
-
     def diagnostics(self) -> dict:
         visits = self.visits()[self.allowed_cells()]
         return {"train/value_estimate": self.value, "train/epsilon": self.epsilon(),
@@ -281,11 +264,11 @@ class ModelBased:
             "value": self.value,
             "solves": self.solves,
             "next_solve": self.next_solve,
-            **tabular_state(self),
+            **self.common_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        restore_tabular_state(self, state, "model-based")
+        self.restore_common_state(state, "model-based")
         self.keys = state["keys"].numpy().astype(np.int64)
         self.counts = state["counts"].numpy().astype(np.float64)
         self.cost_sum = state["cost_sum"].numpy().astype(np.float64)

@@ -46,20 +46,19 @@ from .. import checks, matrix_game
 from ..errors import ConfigError
 from .learning import (
     LearnerSettings,
-    OnPolicyLevel,
+    SamplingLearner,
     averaged_update,
     check_table_memory,
     exploring_restarts,
     forced_from_masks,
-    linear_epsilon,
     play_step,
-    restore_tabular_state,
     sample_actions,
-    tabular_state,
+    state_shape,
 )
+from .level import OnPolicyLevel
 
-__all__ = ["NashQSettings", "NashQ", "OnlineNashQ", "VarianceReducedNashQ", "QLearningAttacker", "OBJECTIVES",
-           "ALGORITHMS"]
+__all__ = ["NashQSettings", "NashQ", "TabularNashQ", "OnlineNashQ", "VarianceReducedNashQ", "QLearningAttacker",
+           "OBJECTIVES", "ALGORITHMS"]
 
 OBJECTIVES = ("average", "discounted", "discounted_plain")
 ALGORITHMS = ("auto", "variance_reduced", "online")
@@ -115,30 +114,29 @@ class NashQSettings(LearnerSettings):
         return "online"
 
 
-class NashQ:
-    """The learner, built from the environment alone (model-free): ``NashQ(env, settings)`` is an
-    :class:`OnlineNashQ` or a :class:`VarianceReducedNashQ`, as ``settings.algorithm`` says."""
+def NashQ(env, settings: NashQSettings, device="cpu") -> "TabularNashQ":
+    """The Nash-Q learner, built from the environment alone (model-free): an
+    :class:`OnlineNashQ` or a :class:`VarianceReducedNashQ`, as ``settings.algorithm`` says
+    (``auto``: :meth:`NashQSettings.algorithm_for` the sampler's state shape). A factory,
+    spelt as the class it stands for; the learner keeps the sampler it read the shape from."""
+    sampler = env.transition_sampler()
+    algorithm = settings.validate().algorithm_for(state_shape(sampler))
+    cls = VarianceReducedNashQ if algorithm == "variance_reduced" else OnlineNashQ
+    return cls(env, settings, device, sampler=sampler)
 
-    def __new__(cls, env, settings: NashQSettings, device="cpu"):
-        if cls is NashQ:
-            sampler = env.transition_sampler()
-            shape = tuple(getattr(sampler, "state_shape", (sampler.n_states,)))
-            cls = VarianceReducedNashQ if settings.validate().algorithm_for(shape) == "variance_reduced" else OnlineNashQ
-        return object.__new__(cls)
+
+class TabularNashQ(SamplingLearner):
+    """What both Nash-Q algorithms share: one joint table ``Q(s, nu, a)`` and its stage-game
+    equilibria (eq. policy)."""
 
     algorithm: str  # the subclass's own value of solver.algorithm
 
-    def _setup(self, env, settings: NashQSettings, device) -> tuple[int, int, int]:
-        """What both algorithms start with: settings, sampler, device, table shape (checked against
-        memory), the forced pair and the learner's generator. Returns ``(N, m, n)``."""
-        self.settings = settings.validate()
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        N, m, n = self.sampler.n_states, self.sampler.n_controller, self.sampler.n_attacker
-        self.shape = (N, m, n)
+    def _setup(self, env, settings: NashQSettings, device, sampler=None) -> tuple[int, int, int]:
+        """The sampling learner's setup, the table's size checked against memory, and the forced
+        pair. Returns ``(N, m, n)``."""
+        N, m, n = super()._setup(env, settings, device, sampler)
         check_table_memory("solver=nash_q", N, m, n, TABLE_BYTES_PER_CELL)
         self.forced = forced_from_masks(*self.sampler.masks())
-        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
         return N, m, n
 
     def _solve(self) -> None:
@@ -159,20 +157,18 @@ class NashQ:
         return self.Q.view(self.shape).cpu().numpy().copy()
 
 
-class OnlineNashQ(NashQ):
+class OnlineNashQ(TabularNashQ):
     """Nash-Q on the batch's own transitions, with exploration and exploring restarts."""
 
     algorithm = "online"
 
-    def __init__(self, env, settings: NashQSettings, device="cpu"):
-        N, m, n = self._setup(env, settings, device)
+    def __init__(self, env, settings: NashQSettings, device="cpu", sampler=None):
+        N, m, n = self._setup(env, settings, device, sampler)
         self.Q = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.counts = torch.zeros(N * m * n, dtype=torch.float64, device=self.device)
         self.tau = torch.zeros(settings.batch, dtype=torch.int64, device=self.device)
         # the last environments play the learned pair as it stands and measure its level
-        fraction = settings.level_fraction if settings.objective == "average" else 0.0
-        self.level = OnPolicyLevel.in_batch(self.tau, fraction, N, self.gen)
-        self.env_steps = 0
+        self.level = OnPolicyLevel.in_batch(self.tau, settings.level_fraction if self.eta == 1.0 else 0.0, N, self.gen)
         self.iteration = 0
         self.refresh()
 
@@ -202,10 +198,6 @@ class OnlineNashQ(NashQ):
         if self.settings.objective == "discounted":
             return float((2.0 - self.settings.eta) * self.V[0])
         return float(self.V[0])
-
-    def epsilon(self) -> float:
-        s = self.settings
-        return linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
 
     # -- one vectorised iteration ----------------------------------------------------------------
     def update(self) -> None:
@@ -242,12 +234,12 @@ class OnlineNashQ(NashQ):
             "counts": self.counts.cpu().clone(),
             "iteration": self.iteration,
             "level": self.level.state_dict(),
-            **tabular_state(self),
+            **self.common_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
         self._check_saved_algorithm(state)
-        restore_tabular_state(self, state, "Nash-Q")
+        self.restore_common_state(state, "Nash-Q")
         self.Q = state["Q"].to(self.device, torch.float64)
         self.counts = state["counts"].to(self.device, torch.float64)
         self.iteration = int(state["iteration"])
@@ -255,7 +247,7 @@ class OnlineNashQ(NashQ):
         self.refresh()
 
 
-class VarianceReducedNashQ(NashQ):
+class VarianceReducedNashQ(TabularNashQ):
     """Synchronous, variance-reduced Nash-Q on the average cost, in stochastic-shortest-path form.
 
     Model-free as :class:`OnlineNashQ`: only sampled transitions, but of every cell ``(s, i, j)``
@@ -302,8 +294,8 @@ class VarianceReducedNashQ(NashQ):
 
     algorithm = "variance_reduced"
 
-    def __init__(self, env, settings: NashQSettings, device="cpu"):
-        N, m, n = self._setup(env, settings, device)
+    def __init__(self, env, settings: NashQSettings, device="cpu", sampler=None):
+        N, m, n = self._setup(env, settings, device, sampler)
         defaults = NashQSettings()
         changed = [f"solver.{k}" for k in ONLINE_ONLY if getattr(settings, k) != getattr(defaults, k)]
         if changed:
@@ -320,7 +312,6 @@ class VarianceReducedNashQ(NashQ):
         self.epoch, self.epoch_samples, self.sweep, self.sweeps = 0, self.FIRST_EPOCH_SAMPLES, 0, 0
         self.returned = False  # has any sampled transition reached the reference state 0?
         self.tau = torch.zeros(0, dtype=torch.int64, device=self.device)  # no environments to carry
-        self.env_steps = 0
         self.iteration = 0
 
     @property
@@ -389,11 +380,11 @@ class VarianceReducedNashQ(NashQ):
     def state_dict(self) -> dict:
         return {"Q": self.Q.cpu().clone(), "W": self.W.cpu().clone(), "counts": self.counts.cpu().clone(),
                 "V_bar": self.V_bar.cpu().clone(), "g": self.g.cpu().clone(), "algorithm": self.algorithm,
-                **{k: getattr(self, k) for k in self._SCALARS}, **tabular_state(self)}
+                **{k: getattr(self, k) for k in self._SCALARS}, **self.common_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self._check_saved_algorithm(state)
-        restore_tabular_state(self, state, "Nash-Q")
+        self.restore_common_state(state, "Nash-Q")
         for k in ("Q", "W", "counts", "V_bar", "g"):
             setattr(self, k, state[k].to(self.device, torch.float64))
         for k in self._SCALARS:
@@ -405,17 +396,14 @@ class VarianceReducedNashQ(NashQ):
 # The paper's baseline: an attacker adapting by standard (single-agent) Q-learning
 
 
-class QLearningAttacker:
+class QLearningAttacker(SamplingLearner):
     """RVI Q-learning of the attacker's best reply to a *fixed* controller policy, model-free.
 
     ``Qa(s, a) <- Qa + alpha (c + Va(s') - Va(0) - Qa)`` with ``Va(s) = max_a Qa(s, a)``;
-    epsilon-greedy with exploring restarts, as in :class:`NashQ`."""
+    epsilon-greedy with exploring restarts, as in :class:`OnlineNashQ`."""
 
     def __init__(self, env, controller: np.ndarray, settings: NashQSettings, device="cpu"):
-        self.settings = settings.validate()
-        self.sampler = env.transition_sampler()
-        self.device = torch.device(device)
-        N, n = self.sampler.n_states, self.sampler.n_attacker
+        N, _, n = self._setup(env, settings, device)
         self.N, self.n = N, n
         self.x = torch.as_tensor(np.asarray(controller), dtype=torch.float64, device=self.device)
         _, ma = self.sampler.masks()
@@ -423,8 +411,6 @@ class QLearningAttacker:
         self.Q = torch.zeros(N, n, dtype=torch.float64, device=self.device)
         self.counts = torch.zeros(N * n, dtype=torch.float64, device=self.device)
         self.tau = torch.zeros(settings.batch, dtype=torch.int64, device=self.device)
-        self.gen = torch.Generator(device=self.device).manual_seed(int(settings.seed))
-        self.env_steps = 0
 
     def values(self) -> tuple[torch.Tensor, torch.Tensor]:
         masked = torch.where(self.mask, self.Q, -torch.inf)
@@ -437,7 +423,7 @@ class QLearningAttacker:
     def update(self) -> None:
         s = self.settings
         V, greedy = self.values()
-        eps = linear_epsilon(s.eps_start, s.eps_end, s.eps_decay_steps, self.env_steps)
+        eps = self.epsilon()
         a_c = sample_actions(self.x, self.tau, 0.0, self.gen)
         greedy_table = torch.nn.functional.one_hot(greedy, self.n).to(torch.float64)
         a_a = sample_actions(greedy_table, self.tau, eps, self.gen)
