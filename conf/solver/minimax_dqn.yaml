@@ -29,7 +29,7 @@ level_fraction: 0.0     # opt-in (0: off; 0.125 in the large-N benchmark): share
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 checkpoint_every: 10000000
-checkpoint_buffer: true # include the replay buffer in checkpoints: exact resume, ~256 MB at the default buffer_size
+checkpoint_buffer: false  # true: checkpoints also hold the replay buffer (~256 MB at the default buffer_size), which an exact resume needs
 time_limit: 160         # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
 monitor_exact: true     # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)
 resume: null            # path of a minimax_dqn checkpoint to continue (same game and settings; steps may grow)

@@ -129,7 +129,7 @@ class LoopSettings:
     monitor_exact: bool = True
     progress: bool = True
     resume: str | None = None
-    checkpoint_buffer: bool = True
+    checkpoint_buffer: bool = False
 
     @classmethod
     def from_config(cls, scfg: dict, spec: LearnerSpec) -> "LoopSettings":
@@ -146,7 +146,7 @@ class LoopSettings:
             monitor_exact=flag("monitor_exact", True),
             progress=flag("progress", True),
             resume=scfg.get("resume"),
-            checkpoint_buffer=flag("checkpoint_buffer", True),
+            checkpoint_buffer=flag("checkpoint_buffer", False),
         )
 
 
