@@ -40,7 +40,7 @@ __all__ = [
 class Learner(Protocol):
     """What the training loop (:mod:`dosrl.cli.training`) needs of a learner."""
 
-    settings: "LearnerSettings"
+    settings: LearnerSettings
     env_steps: int  # environment steps taken so far (all parallel environments together)
 
     def update(self) -> None:

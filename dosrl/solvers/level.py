@@ -39,7 +39,7 @@ class OnPolicyLevel:
         self.horizon = self.min_horizon
 
     @classmethod
-    def in_batch(cls, tau: torch.Tensor, fraction: float, n_states: int, gen: torch.Generator) -> "OnPolicyLevel":
+    def in_batch(cls, tau: torch.Tensor, fraction: float, n_states: int, gen: torch.Generator) -> OnPolicyLevel:
         """The level measured by the last ``int(fraction * batch)`` environments of ``tau``
         (whose holding times are staggered over ``0..n_states-1`` in place); ``explores`` marks
         the others, which explore and restart as before."""

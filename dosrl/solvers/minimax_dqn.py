@@ -132,7 +132,7 @@ class DQNSettings(LearnerSettings):
     level_fraction: float = 0.0  # share of the environments that measure the average-cost level (average, double); 0: off
     seed: int = 0
 
-    def validate(self) -> "DQNSettings":
+    def validate(self) -> DQNSettings:
         checks.choice("solver.variant", self.variant, VARIANTS)
         checks.choice("solver.regression", self.regression, REGRESSIONS)
         if self.variant == "discounted":

@@ -65,7 +65,7 @@ class ModelBasedSettings(LearnerSettings):
     reset_prob: float = 0.8  # per-step chance of an exploring restart, at a state drawn where samples matter
     seed: int = 0
 
-    def validate(self) -> "ModelBasedSettings":
+    def validate(self) -> ModelBasedSettings:
         checks.choice("solver.objective", self.objective, OBJECTIVES)
         if self.objective == "discounted":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)

@@ -85,7 +85,7 @@ class NashQSettings(LearnerSettings):
     level_fraction: float = 0.0  # share of the batch that measures the average-cost level (average only); 0: off
     seed: int = 0
 
-    def validate(self) -> "NashQSettings":
+    def validate(self) -> NashQSettings:
         checks.choice("solver.objective", self.objective, OBJECTIVES)
         checks.choice("solver.algorithm", self.algorithm, ALGORITHMS)
         if self.algorithm == "variance_reduced" and self.objective != "average":
@@ -114,7 +114,7 @@ class NashQSettings(LearnerSettings):
         return "online"
 
 
-def NashQ(env, settings: NashQSettings, device="cpu") -> "TabularNashQ":
+def NashQ(env, settings: NashQSettings, device="cpu") -> TabularNashQ:
     """The Nash-Q learner, built from the environment alone (model-free): an
     :class:`OnlineNashQ` or a :class:`VarianceReducedNashQ`, as ``settings.algorithm`` says
     (``auto``: :meth:`NashQSettings.algorithm_for` the sampler's state shape). A factory,
