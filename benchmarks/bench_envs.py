@@ -35,8 +35,8 @@ def main() -> None:
         for method in ("fused", "kernel"):
             rates = []
             for seed in range(3):
-                r = monte_carlo(g, sol.controller, sol.attacker, env=env, T=T, batch=100_000 if env == "scheduling" else 10_000,
-                                seed=seed, method=method)
+                r = monte_carlo(g, sol.controller, sol.attacker, env=env, T=T,
+                                batch=100_000 if env == "scheduling" else 10_000, seed=seed, method=method)
                 rates.append(r.steps_per_s)
             print(f"  {env:11s} {method:6s}: best {max(rates):.3g} env-steps/s, median {np.median(rates):.3g}"
                   f"  (target {target:.0e}; ratio {max(rates) / target:.2f}); last run {r.seconds:.2f} s, "

@@ -43,7 +43,7 @@ def main() -> None:
     print("exact average-cost solve, paper game, N = 50 (best / median of 20, ms):")
     worst = 0.0
     for lam, g in zip(lams, games):
-        b, m = best_of(lambda: solve_stationary(g), 20)
+        b, m = best_of(lambda g=g: solve_stationary(g), 20)
         worst = max(worst, m)
         print(f"  lam_a = {lam:.2f}: {b * 1e3:6.2f} / {m * 1e3:6.2f}")
     print(f"  worst median {worst * 1e3:.2f} ms (target <= 5 ms)")

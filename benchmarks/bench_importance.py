@@ -49,7 +49,8 @@ def main() -> None:
     ap.add_argument("--T", type=int, default=1_000_000)
     args = ap.parse_args()
     torch.set_num_threads(2)
-    print(f"T = {args.T:.0e} steps, the exact equilibrium pair, seeds 0..{args.seeds - 1}; error = (MC - exact) / exact")
+    print(f"T = {args.T:.0e} steps, the exact equilibrium pair, seeds 0..{args.seeds - 1}; "
+          "error = (MC - exact) / exact")
     header = (f"{'lam_a':>5s} {'env':>11s} | {'exact':>8s} {'untrunc.':>8s} | {'auto: estimate':>18s} {'method':>10s} "
               f"{'tilt':>5s} {'ess':>7s} {'err%':>6s} {'z':>5s} | {'fused: estimate':>18s} {'err%':>6s} {'z':>5s}")
     print(header)

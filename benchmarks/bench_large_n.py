@@ -142,7 +142,8 @@ def main() -> None:
         prior = json.loads(out.with_suffix(".json").read_text())
         if (prior["seed"], prior["budget"], prior["changes"]) != (args.seed, args.budget, changes):
             sys.exit(f"--merge: {out.with_suffix('.json')} is of seed {prior['seed']}, budget {prior['budget']}, "
-                     f"changes {prior['changes']}; this run is of seed {args.seed}, budget {args.budget}, changes {changes}")
+                     f"changes {prior['changes']}; this run is of seed {args.seed}, budget {args.budget}, "
+                     f"changes {changes}")
         prior_rows = prior["rows"]
         merged = {"merged_stamps": merged_stamps(prior)}
     kept = {r["index"]: {k: v for k, v in r.items() if k in LEARNERS and k not in learners} for r in prior_rows}

@@ -67,7 +67,7 @@ def main() -> None:
 
     g = game_at(0.4)
     ex = solve(g)
-    print("\nNashConv / J~ against env steps at lam_a = 0.4 (exact J~ = %.2f):" % ex.value)
+    print(f"\nNashConv / J~ against env steps at lam_a = 0.4 (exact J~ = {ex.value:.2f}):")
     checkpoints = [10**7, 3 * 10**7, 10**8, 3 * 10**8] if not args.quick else [10**7, 3 * 10**7, 10**8]
     for objective in ("average", "discounted", "discounted_plain"):
         # variance_reduced learns the average cost only: the discounted objectives are online's
@@ -82,7 +82,7 @@ def main() -> None:
               + f"   value estimate {learner.value_estimate:.2f}")
 
     lams = [0.4, 0.6] if args.quick else list(np.round(np.arange(0.35, 0.901, 0.05), 2))
-    print("\ndefault run at each lam_a (budget %d env steps):" % default_settings(args.algorithm).steps)
+    print(f"\ndefault run at each lam_a (budget {default_settings(args.algorithm).steps} env steps):")
     print("  lam_a  NashConv/J~  thres_c (exact)  thres_a (exact)  p_attack  time")
     ok = True
     for lam in lams:

@@ -46,7 +46,8 @@ def exact_part() -> dict:
                          value=sol.value, solve_s=solve_s, nash_conv=nc["nash_conv"],
                          nash_conv_s=time.perf_counter() - t0, iterations=sol.iterations))
     print("exact solver (strategy iteration, sparse evaluations), NashConv of its pair through both best responses")
-    print(f"{'K':>2} {'N':>4} {'tx':>3} {'states':>8} {'stage':>6} {'value':>10} {'solve s':>8} {'NashConv':>9} {'BR s':>6}")
+    print(f"{'K':>2} {'N':>4} {'tx':>3} {'states':>8} {'stage':>6} {'value':>10} {'solve s':>8} {'NashConv':>9} "
+          f"{'BR s':>6}")
     for r in rows:
         print(f"{r['K']:>2} {r['N']:>4} {r['max_tx']:>3} {r['states']:>8,} {r['stage']:>6} {r['value']:>10.2f} "
               f"{r['solve_s']:>8.2f} {r['nash_conv']:>9.2g} {r['nash_conv_s']:>6.1f}")

@@ -120,7 +120,7 @@ def _draw_system(rng: np.random.Generator, lam_a: float) -> tuple[dict, LinearSy
                 "C": rng.uniform(0.5, 1.5, (p_out, n)) * rng.choice([-1, 1], (p_out, n)),
                 "Q": _spd(rng, n), "R": _spd(rng, p_out), "W": _spd(rng, n), "U": _spd(rng, m_in)}
         try:
-            system = make_system(**mats)
+            make_system(**mats)
         except ConfigError:  # not stabilisable or not detectable: draw again
             continue
         # round-trip through plain lists (what a config holds), so that overrides rebuild it exactly
@@ -172,7 +172,9 @@ def draw_game(rng: np.random.Generator, index: int = 0) -> FamilyGame:
         # the threshold grows with the cost of transmitting: bracket the cost scale at fixed
         # c_a / c_s (a search truncation long enough for the tail after the threshold), then bisect
         N_search = 2 * target + int(10 / lam_a)
-        thr_of = lambda c: _threshold(system, lam, lam_a, c, ratio * c, N_search)  # noqa: E731
+        def thr_of(c, system=system, lam=lam, lam_a=lam_a, ratio=ratio, N_search=N_search):
+            return _threshold(system, lam, lam_a, c, ratio * c, N_search)
+
         lo = hi = float(_game(system, lam, lam_a, 1.0, 1.0, 2).state_cost[0])
         while (t := thr_of(hi)) is not None and t < target and hi < 1e200:
             lo, hi = hi, 4.0 * hi

@@ -105,7 +105,8 @@ def load_checkpoint(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, corrupt, foreign, or holding code: not a checkpoint we load
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a dosrl checkpoint ({type(exc).__name__})") from None
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a dosrl checkpoint "
+                              f"({type(exc).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not a dosrl policy checkpoint")
     if data.get("version") != VERSION:

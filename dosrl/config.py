@@ -38,7 +38,8 @@ def conf_dir() -> Path:
     for cand in (here / "conf", here.parent / "conf"):
         if (cand / "config.yaml").is_file():
             return cand
-    raise ConfigError(f"the dosrl config directory was not found (looked in {here / 'conf'} and {here.parent / 'conf'})")
+    raise ConfigError(f"the dosrl config directory was not found (looked in {here / 'conf'} and "
+                      f"{here.parent / 'conf'})")
 
 
 def _option(group: str, name: str) -> dict:

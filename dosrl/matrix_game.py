@@ -209,8 +209,9 @@ def solve_simplex(Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     Games with a pure saddle point are answered directly; each other game is shifted and scaled
     to entries in ``[1, 2]`` (the value moves with it), so that the pivots see well-scaled data
     whatever the costs' magnitude; the arithmetic is float64 for any input dtype. Every returned
-    pair is verified: its exploitability must be within ``1e-10`` of the game's spread of entries. A game that fails the check (none has in the tests) is solved
-    again by HiGHS, with a warning, rather than returned unverified.
+    pair is verified: its exploitability must be within ``1e-10`` of the game's spread of entries.
+    A game that fails the check (none has in the tests) is solved again by HiGHS, with a warning,
+    rather than returned unverified.
     """
     shape = Q.shape
     m, n = shape[-2], shape[-1]

@@ -29,8 +29,8 @@ action, as at ``N - 1`` in eq. prob_Q).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp

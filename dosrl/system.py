@@ -220,7 +220,8 @@ def system_from_config(cfg) -> LinearSystem:
     return make_system(*(cfg.get(k) for k in _MATRICES), P0=cfg.get("P0"))
 
 
-def cost_table(system: LinearSystem, N: int, M: np.ndarray | None = None, P_start: np.ndarray | None = None) -> np.ndarray:
+def cost_table(system: LinearSystem, N: int, M: np.ndarray | None = None,
+               P_start: np.ndarray | None = None) -> np.ndarray:
     """``c[tau] = tr(M f^tau(Pbar))`` for ``tau = 0..N`` (the state cost of eq. obja_2).
 
     Raises ``ValueError`` naming the first ``tau`` at which the table overflows float64: a

@@ -66,7 +66,8 @@ def sweep_table(jobs: list[dict], learned: str = "nash_q") -> list[dict]:
         by.setdefault(round(float(s["lam_a"]), 6), {})[s["solver"]] = s
     missing = {name: [lam for lam in sorted(by) if name not in by[lam]] for name in ("exact", learned)}
     if any(missing.values()):
-        parts = [f"no {name} job for lam_a = {', '.join(f'{v:g}' for v in lams)}" for name, lams in missing.items() if lams]
+        parts = [f"no {name} job for lam_a = {', '.join(f'{v:g}' for v in lams)}"
+                 for name, lams in missing.items() if lams]
         raise IncompleteSweep("incomplete sweep: " + "; ".join(parts) + " (rerun the sweep: finished jobs are skipped)")
     rows = []
     for lam in sorted(by):

@@ -29,7 +29,8 @@ import figures  # noqa: E402
 
 
 def table_md(rows: list[dict]) -> str:
-    lines = ["| lam_a | exact J~ | learned J~ | NashConv | thres_c | thres_a | p_transmit | p_attack | MC cost (T=1e6) |",
+    lines = ["| lam_a | exact J~ | learned J~ | NashConv | thres_c | thres_a | p_transmit | p_attack "
+             "| MC cost (T=1e6) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         mc = f"{r['mc_cost']:.2f} ± {r['mc_stderr']:.2f}" if r.get("mc_cost") is not None else "-"

@@ -34,7 +34,8 @@ def test_the_pages_exist():
 
 
 def test_the_link_pattern_reads_links_and_images_but_not_code():
-    text = "[a](x.md#h) ![b](img.png) `[c](no.md)` [d](https://e.org) [e](mailto:a@b) [f](#top)\n```\n[g](no2.md)\n```\n"
+    text = ("[a](x.md#h) ![b](img.png) `[c](no.md)` [d](https://e.org) [e](mailto:a@b) [f](#top)\n"
+            "```\n[g](no2.md)\n```\n")
     assert list(relative_links(text)) == ["x.md#h", "img.png"]
 
 

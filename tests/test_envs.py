@@ -14,7 +14,8 @@ from dosrl.solvers.exact import solve_stationary
 
 from .conftest import quiet_game
 
-MULTI = dict(success=[[0, 0, 0], [0.9, 0.6, 0.35], [0.98, 0.8, 0.6]], cost_controller=[0, 10, 25], cost_attacker=[0, 8, 20])
+MULTI = dict(success=[[0, 0, 0], [0.9, 0.6, 0.35], [0.98, 0.8, 0.6]], cost_controller=[0, 10, 25],
+             cost_attacker=[0, 8, 20])
 
 
 @pytest.mark.parametrize("batch", [(), (3,), (2, 4)])

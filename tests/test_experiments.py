@@ -78,7 +78,8 @@ def test_adaptive_attacker_against_controllers(exact_sweep):
 
 def sweep(tmp_path, *extra):
     return subprocess.run(
-        [sys.executable, "-m", "dosrl", "+experiment=paper_sweep", "game.lam_a=0.4,0.6", "hydra/launcher=submitit_local",
+        [sys.executable, "-m", "dosrl", "+experiment=paper_sweep", "game.lam_a=0.4,0.6",
+         "hydra/launcher=submitit_local",
          "post_eval.T=20000", "++solver.steps=300000", "++solver.batch=20000", "++solver.eps_decay_steps=200000",
          f"hydra.sweep.dir={tmp_path / 'multirun'}", *extra],
         capture_output=True, text=True, cwd=tmp_path, timeout=600,

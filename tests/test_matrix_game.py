@@ -33,7 +33,8 @@ def test_2x2_against_lp(entries):
 
 def test_2x2_batch_random_and_degenerate():
     g = torch.Generator().manual_seed(0)
-    Q = torch.randn(20000, 2, 2, generator=g, dtype=torch.float64) * 10.0 ** torch.randint(-3, 4, (20000, 1, 1), generator=g)
+    scale = 10.0 ** torch.randint(-3, 4, (20000, 1, 1), generator=g)
+    Q = torch.randn(20000, 2, 2, generator=g, dtype=torch.float64) * scale
     Q[:2000] = torch.randint(-1, 2, (2000, 2, 2), generator=g).double()  # ties everywhere
     v, x, y = solve_2x2(Q)
     _check_equilibrium(Q, v, x, y, 1e-12)

@@ -146,7 +146,8 @@ def test_rho_is_the_one_step_level_at_state_zero(easy_game):
 
 
 def test_cell_regression_has_the_gradient_of_least_squares_on_every_target(easy_game):
-    learner = train(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**{**SMALL, "steps": 150_000, "warmup_steps": 50_000}))
+    settings = DQNSettings(**{**SMALL, "steps": 150_000, "warmup_steps": 50_000})
+    learner = train(SchedulingGameEnv(easy_game, seed=1), settings)
     learner.recompute_targets()
     data = learner.buffer.storage[:].reshape(-1)
     params = list(learner.loss.value_network_params.values(True, True))

@@ -153,7 +153,8 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     assert len(summary["history"]) == 4 and summary["history"][0]["env_steps"] == 500_000
     # resume from the checkpoint with a larger budget; a checkpoint of another game is refused
     proc = run_dosrl(tmp_path, "solver=nash_q", "solver.algorithm=online", "game.N=12", "game.lam_a=0.5",
-                     "solver.steps=2500000", "solver.batch=20000", "solver.eps_decay_steps=1500000", "solver.progress=false",
+                     "solver.steps=2500000", "solver.batch=20000", "solver.eps_decay_steps=1500000",
+                     "solver.progress=false",
                      f"solver.resume={summary['checkpoint']}", run="run2")
     assert proc.returncode == 0, proc.stderr
     assert json.loads((tmp_path / "run2" / "summary.json").read_text())["env_steps"] == 2_500_000

@@ -1,8 +1,9 @@
 """Can minimax-DQN's network hold each large-N game's equilibrium? An oracle for its function class
-(issue 11): the learner's own regression, given the exact ``Q*`` as its targets.
+(docs/results/large_n.md): the learner's own regression, given the exact ``Q*`` as its targets.
 
 For each game of a family draw this builds :class:`~dosrl.solvers.minimax_dqn.MinimaxDQN` at its
-default settings (``bench_large_n.build``, plus ``--set`` changes), hands it the exact stage matrices ``Q*`` (eq. policy,
+default settings (``bench_large_n.build``, plus ``--set`` changes), hands it the exact stage
+matrices ``Q*`` (eq. policy,
 ``G.shapley`` of the exact relative values, ``V(0) = J~`` as the learner's RVI form has it) as the
 cell-mean targets of every holding time, with equal weights, fits its target normalisation to
 them as a target update does, and takes ``--steps`` of its own clipped Adam gradient steps
@@ -89,8 +90,9 @@ def main() -> None:
         curves = "; ".join(" ".join(f"{100 * v:.2f}" for v in r["nash_conv"]) for r in runs.values())
         print(f"{g.index:4d} {g.N:5d} {g.threshold:10d}  {ends}   ({curves})", flush=True)
     worst = [max(r["nash_conv"][-1] for r in row["runs"].values()) for row in rows]
+    last = [r["nash_conv"][-1] for row in rows for r in row["runs"].values()]
     print(f"worst seed <= 2% on {sum(w <= 0.02 for w in worst)} of {len(rows)} games; "
-          f"median over all runs {100 * float(np.median([r['nash_conv'][-1] for row in rows for r in row['runs'].values()])):.2f}%")
+          f"median over all runs {100 * float(np.median(last)):.2f}%")
     if args.out is not None:
         write_json(args.out, {"seed": args.seed, "steps": args.steps, "changes": changes, "rows": rows})
 

@@ -8,7 +8,8 @@ from ..errors import ConfigError
 ENVS = ("scheduling", "closed_loop")
 
 
-def make_env(name: str, overrides: list[str] | None = None, batch_size=(), device="cpu", seed: int | None = None, **kwargs):
+def make_env(name: str, overrides: list[str] | None = None, batch_size=(), device="cpu", seed: int | None = None,
+             **kwargs):
     """Build ``"scheduling"`` (:class:`SchedulingGameEnv`) or ``"closed_loop"``
     (:class:`NetworkedControlEnv`) from ``conf/`` with overrides of the model, e.g.
     ``make_env("closed_loop", ["game.lam_a=0.6", "system=scalar"], batch_size=1024)``."""

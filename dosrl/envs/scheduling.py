@@ -263,7 +263,7 @@ class SchedulingGameEnv(EnvBase):
         self.rng.manual_seed(int(seed) if seed is not None else 0)
         return seed
 
-    def transition_sampler(self) -> "TransitionSampler":
+    def transition_sampler(self) -> TransitionSampler:
         """The model-free interface of this environment for fast vectorised learners."""
         return TransitionSampler(self)
 
@@ -277,7 +277,7 @@ class TransitionSampler:
     holding-time vector they index in row-major order (``(N,)`` for one plant, ``(N,) * K`` for
     a network), so that a function approximator can read per-link features."""
 
-    def __init__(self, env: "SchedulingGameEnv"):
+    def __init__(self, env: SchedulingGameEnv):
         kernel, rng, device = env.kernel, env.rng, env.device
         self.n_states = int(env.observation_spec[env.state_key].space.n)
         self.state_shape = tuple(kernel.state_shape)

@@ -49,7 +49,8 @@ class MCResult:
     N: int
     rare_state_share: float | None = None  # share of J~ from states expected < 30 visits in T steps
     predicted_cost_untruncated: float | None = None  # what an uncapped holding time costs (closed loop)
-    reliable: bool | None = None  # the standard error can be trusted (plain: rare_state_share <= 1%; importance: ess >= 1000)
+    # the standard error can be trusted (plain: rare_state_share <= 1%; importance: ess >= 1000)
+    reliable: bool | None = None
     requested_method: str = ""  # eval.method as given (auto: the method above is its choice)
     # importance sampling: the channel's tilt, Kish's effective sample size of the cycles'
     # weights, the number of complete cycles, and the standard error the exact second moments

@@ -68,7 +68,8 @@ def _solve_stage(game: SchedulingGame, Q: np.ndarray) -> tuple[np.ndarray, np.nd
     return val.numpy(), x.numpy(), y.numpy()
 
 
-def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float = 1e-11, max_iter: int = 500) -> Solution:
+def solve_stationary(game: SchedulingGame, eta: float | None = None, tol: float = 1e-11,
+                     max_iter: int = 500) -> Solution:
     """Stationary equilibrium for ``eta = 1`` (average cost) or ``eta < 1`` (discounted).
 
     Newton-like Pollatschek-Avi-Itzhak steps first (evaluate the stage games' equilibrium pair

@@ -239,7 +239,8 @@ def check_table_memory(name: str, n_states: int, m: int, n: int, bytes_per_cell:
     more than half of this machine's memory (a product state space: ``N^K`` grows fast)."""
     need, have = n_states * m * n * bytes_per_cell, memory_bytes()
     if need > have // 2:
-        raise ConfigError(f"{name}: its tables over {n_states:,} states x {m} x {n} actions ({n_states * m * n:,} cells) "
-                          f"need about {need / 2**30:.1f} GiB, more than half of this machine's {have / 2**30:.1f} GiB; "
+        raise ConfigError(f"{name}: its tables over {n_states:,} states x {m} x {n} actions "
+                          f"({n_states * m * n:,} cells) need about {need / 2**30:.1f} GiB, more than half of "
+                          f"this machine's {have / 2**30:.1f} GiB; "
                           "use solver=minimax_dqn, which stores no table")
 
