@@ -1,6 +1,7 @@
 """Tabular Nash-Q: convergence, model-freeness, resume, and the adaptive Q-learning attacker."""
 
 import json
+import re
 
 import pytest
 import torch
@@ -139,11 +140,15 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
                      "solver.steps=2000000", "solver.batch=20000", "solver.eps_decay_steps=1500000",
                      "solver.eval_every=500000")
     assert proc.returncode == 0, proc.stderr
-    # without a terminal the bar is printed once per update (4 evaluations, the start and the close)
-    bars = [line for line in proc.stderr.replace("\r", "\n").splitlines() if line.startswith("nash_q:")]
-    assert 4 <= len(bars) <= 7, bars
     run = tmp_path / "run"
     summary = json.loads((run / "summary.json").read_text())
+    # without a terminal the bar is printed once per update: the start, 4 evaluations by steps, one
+    # every solver.eval_every_s = 5 s, the moves between them (at least one every 2 s) and the close
+    bars = [line for line in proc.stderr.replace("\r", "\n").splitlines() if line.startswith("nash_q:")]
+    assert 4 <= len(bars) <= 7 + 1.2 * summary["train_s"] + 2, bars
+    elapsed = [int(m[1]) * 60 + int(m[2]) for b in bars if (m := re.search(r"\[(\d+):(\d+)", b))]
+    assert len(elapsed) == len(bars) and max(b - a for a, b in zip(elapsed, elapsed[1:])) <= 2, bars
+    assert "nash_conv=" in bars[-1] and "%)" in bars[-1]  # NashConv, absolute and relative
     for key in ("env_steps", "train_s", "exact_value", "value", "nash_conv", "checkpoint"):
         assert key in summary
     assert summary["solver"] == "nash_q" and summary["env_steps"] >= 2_000_000

@@ -28,6 +28,7 @@ policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage e
 level_fraction: 0.0     # opt-in (0: off; 0.125 in the large-N benchmark): share of the environments that play the pair unexplored and unrestarted, measuring the average-cost level
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
+eval_every_s: 5         # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 10000000
 checkpoint_buffer: true # include the replay buffer in checkpoints: exact resume, ~256 MB at the default buffer_size
 time_limit: 160         # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none

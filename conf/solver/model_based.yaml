@@ -14,6 +14,7 @@ eps_decay_steps: 500000
 reset_prob: 0.8           # per-step chance of an exploring restart, at a state drawn where samples matter
 seed: 0
 eval_every: 50000         # env steps between exact NashConv evaluations (TensorBoard, summary history)
+eval_every_s: 5           # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 500000
 time_limit: null          # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
 monitor_exact: true       # judge the learned pair by the exact solver at every eval

@@ -13,6 +13,7 @@ reset_prob: 0.1           # exploring restarts: reach the rarely visited deep ho
 level_fraction: 0.0       # opt-in (0: off; 0.125 in the large-N benchmark): share of the batch that plays the learned pair unexplored, measuring the average-cost level (objective=average)
 seed: 0
 eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
+eval_every_s: 5           # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 100000000
 time_limit: null          # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
 monitor_exact: true       # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)

@@ -1,5 +1,5 @@
-"""What a person watches while a learner trains: TensorBoard scalars and labelled figures
-(:mod:`.figures`, through ``add_figure``), and a progress bar."""
+"""What a person watches while a learner trains: TensorBoard scalars, labelled figures
+(:mod:`.figures`, through ``add_figure``), the run's hyperparameters and a progress bar."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ __all__ = ["Monitor"]
 
 
 class Monitor:
-    """TensorBoard under ``out_dir/tb/<name>`` and a tqdm bar that prints once per update."""
+    """TensorBoard under ``out_dir/tb/<name>`` and a tqdm bar that prints once per :meth:`advance`."""
 
     def __init__(self, out_dir: Path, name: str, total_steps: int, initial_steps: int = 0, progress: bool = True):
         from torchrl.record.loggers import TensorboardLogger
@@ -20,10 +20,16 @@ class Monitor:
 
         self.out_dir = Path(out_dir)
         self.logger = TensorboardLogger(exp_name=name, log_dir=str(self.out_dir / "tb"))
+        # mininterval 0, miniters 1: every advance is drawn (the caller paces them)
         self.bar = tqdm(total=total_steps, initial=initial_steps, unit="step", unit_scale=True,
-                        disable=not progress, dynamic_ncols=True, desc=name)
-        self.last_steps = initial_steps
-        self.last_t = time.perf_counter()
+                        disable=not progress, dynamic_ncols=True, desc=name, mininterval=0.0, miniters=1)
+        self.bar_steps = self.rate_steps = initial_steps
+        self.bar_t = self.rate_t = time.perf_counter()
+
+    @property
+    def writer(self):
+        """The run's ``torch.utils.tensorboard.SummaryWriter``."""
+        return self.logger.experiment
 
     def scalars(self, step: int, values: dict) -> None:
         for k, v in values.items():
@@ -31,20 +37,42 @@ class Monitor:
                 self.logger.log_scalar(k, float(v), step=step)
 
     def figure(self, tag: str, fig, step: int) -> None:
-        self.logger.experiment.add_figure(tag, fig, global_step=step, close=True)
+        self.writer.add_figure(tag, fig, global_step=step, close=True)
 
-    def advance(self, step: int, **postfix) -> float:
-        """Move the bar to ``step`` (one refresh); returns the env-steps/s since the last call."""
+    def value_chart(self) -> None:
+        """TensorBoard's Custom Scalars: ``exact/value`` and its reference line
+        ``exact/value_reference`` (the exact equilibrium's value) on one chart."""
+        self.writer.add_custom_scalars({"exact": {
+            "value of the learned pair, and the equilibrium's": ["Multiline", [r"^exact/value$",
+                                                                              r"^exact/value_reference$"]],
+            "NashConv, relative to the equilibrium's value": ["Multiline", [r"^exact/nash_conv_relative$"]],
+        }})
+
+    def hparams(self, hparams: dict, metrics: dict) -> None:
+        """The run's hyperparameters (TensorBoard's HParams view) with ``metrics``: tags of scalars
+        this run logs, whose last values the view shows. Written into the run's own event file,
+        so that one run and a sweep of runs read alike."""
+        from torch.utils.tensorboard.summary import hparams as hparams_summary
+
+        for summary in hparams_summary(hparams, metrics):
+            self.writer.file_writer.add_summary(summary)
+
+    def rate(self, step: int) -> float:
+        """The env steps per second since the previous call."""
         now = time.perf_counter()
-        rate = (step - self.last_steps) / max(now - self.last_t, 1e-9)
+        rate = (step - self.rate_steps) / max(now - self.rate_t, 1e-9)
+        self.rate_steps, self.rate_t = step, now
+        return rate
+
+    def advance(self, step: int, **postfix) -> None:
+        """Move the bar to ``step`` (one refresh), showing ``postfix``."""
         if postfix:
             self.bar.set_postfix({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in postfix.items()},
                                  refresh=False)
-        self.bar.update(step - self.last_steps)
-        self.last_steps, self.last_t = step, now
-        return rate
+        self.bar.update(step - self.bar_steps)
+        self.bar_steps, self.bar_t = step, time.perf_counter()
 
     def close(self) -> None:
         self.bar.close()
-        self.logger.experiment.flush()
-        self.logger.experiment.close()
+        self.writer.flush()
+        self.writer.close()

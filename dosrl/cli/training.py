@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from .. import checks, matrix_game
 from ..checkpoint import CheckpointError, check_fingerprint, load_checkpoint, save_checkpoint
@@ -35,7 +36,7 @@ from .figures import policy_figure, stage_value_figure
 from .hydra_config import plain, resolved_config, task_overrides
 from .monitor import Monitor
 
-__all__ = ["LEARNERS", "LoopSettings", "train", "load_resume_state"]
+__all__ = ["LEARNERS", "LoopSettings", "TrainingRun", "train", "load_resume_state"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,6 +126,7 @@ class LoopSettings:
 
     eval_every: int
     checkpoint_every: int
+    eval_every_s: float = 5.0  # seconds between evaluations, whatever the steps
     time_limit: float | None = None  # seconds of training; None: only solver.steps stops the run
     monitor_exact: bool = True
     progress: bool = True
@@ -142,6 +144,8 @@ class LoopSettings:
         return cls(
             eval_every=checks.integer("solver.eval_every", scfg.get("eval_every", spec.eval_every)),
             checkpoint_every=checks.integer("solver.checkpoint_every", scfg.get("checkpoint_every", spec.checkpoint_every)),
+            eval_every_s=checks.number("solver.eval_every_s", scfg.get("eval_every_s", cls.eval_every_s), 0.0,
+                                        low_open=True),
             time_limit=checks.number("solver.time_limit", scfg.get("time_limit"), 0.0, low_open=True, allow_none=True),
             monitor_exact=flag("monitor_exact", True),
             progress=flag("progress", True),
@@ -234,117 +238,197 @@ def _next_multiple(steps: int, every: int) -> int:
     return (steps // every + 1) * every
 
 
-def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
-    """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
-    the learned pair with the summary fields every learner reports."""
-    spec = LEARNERS[solver]
-    scfg = plain(cfg.solver)
-    loop = LoopSettings.from_config(scfg, spec)
-    # solver.steps = null: a time-limited run goes until its time limit; without one, the
-    # learner's own default budget
-    unbounded = scfg.get("steps") is None and loop.time_limit is not None
-    settings = spec.settings.from_config(scfg, **spec.objective(scfg, game), steps=UNBOUNDED_STEPS if unbounded else None)
-    device = str(cfg.get("device", "cpu"))
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
-    state = load_resume_state(loop.resume, game, solver, settings) if loop.resume else None
+BAR_EVERY_S = 1.0  # the progress bar moves at least this often, evaluated or not
 
-    learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1), settings, device)
-    if state is not None:
-        learner.load_state_dict(state["learner"])
-    history: list[dict] = list(state.get("history", [])) if state is not None else []
-    reference = ExactReference(game) if loop.monitor_exact else None
-    exact_pair = None
-    if reference is not None and reference.solution is not None and reference.solution.controller.ndim == 2:
-        exact_pair = (reference.solution.controller, reference.solution.attacker)
-    ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
-    config, overrides = resolved_config(cfg), task_overrides()
-    mon = Monitor(out_dir, solver, None if unbounded else settings.steps, learner.env_steps, progress=loop.progress)
 
-    start = {"env_steps": learner.env_steps, "grad_steps": getattr(learner, "grad_steps", 0)}
-    every, ckpt_every = loop.eval_every, loop.checkpoint_every
-    fig_every = max(every, (100 * every if unbounded else settings.steps) // 10)
-    next_eval = _next_multiple(learner.env_steps, every)
-    next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
-    next_fig = _next_multiple(learner.env_steps, fig_every)
-    last_logged = history[-1]["env_steps"] if history else None
-    last_figure = None
+class TrainingRun:
+    """One learner's training run, step by step: :meth:`__init__` sets it up (settings, resume,
+    the learner, the exact reference, the monitor), :meth:`run` is the loop, and it ends with
+    :meth:`summary`. Within the loop, :meth:`log_point` evaluates (TensorBoard, the summary's
+    history, :meth:`figures`) and :meth:`save` checkpoints.
 
-    network = isinstance(game, NetworkGame)
+    Evaluations come every ``solver.eval_every`` env steps (multiples of it, so the schedule
+    survives a resume) and also once ``solver.eval_every_s`` seconds have passed since the last
+    one. The step-scheduled points (and the final one) form ``history``, which a resume
+    reproduces exactly; the wall-time points go to TensorBoard only (docs/training.md).
+    """
 
-    def figures(x: np.ndarray, y: np.ndarray, steps: int) -> None:
-        nonlocal next_fig, last_figure
-        next_fig, last_figure = _next_multiple(steps, fig_every), steps
-        if network:  # the figures plot against one holding time; a network's is network.png
-            return
-        mon.figure("policy/acting_probability", policy_figure(x, y, exact_pair if reference and reference.active
-                                                             else None, steps), steps)
-        Q = learner.stage_values()
-        V = matrix_game.solve_stage(torch.from_numpy(Q), game.forced)[0].numpy()
-        mon.figure("q/stage_values", stage_value_figure(Q, V, steps), steps)
+    def __init__(self, cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str):
+        self.game, self.solver = game, solver
+        self.spec = spec = LEARNERS[solver]
+        scfg = plain(cfg.solver)
+        self.loop = loop = LoopSettings.from_config(scfg, spec)
+        # solver.steps = null: a time-limited run goes until its time limit; without one, the
+        # learner's own default budget
+        self.unbounded = scfg.get("steps") is None and loop.time_limit is not None
+        self.settings = settings = spec.settings.from_config(
+            scfg, **spec.objective(scfg, game), steps=UNBOUNDED_STEPS if self.unbounded else None)
+        device = str(cfg.get("device", "cpu"))
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
+        state = load_resume_state(loop.resume, game, solver, settings) if loop.resume else None
 
-    def log_point(final: bool = False) -> None:
-        nonlocal last_logged
-        steps = learner.env_steps
-        x, y = learner.policy()
-        point = {"env_steps": steps, **learner.diagnostics()}
-        if not network:
-            point.update({"policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)})
+        self.learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1),
+                                           settings, device)
+        if state is not None:
+            self.learner.load_state_dict(state["learner"])
+        self.history: list[dict] = list(state.get("history", [])) if state is not None else []
+        self.reference = reference = ExactReference(game) if loop.monitor_exact else None
+        self.exact_pair = None
+        if reference is not None and reference.solution is not None and reference.solution.controller.ndim == 2:
+            self.exact_pair = (reference.solution.controller, reference.solution.attacker)
+        self.ckpt_path = Path(out_dir) / str(cfg.get("checkpoint_name", "policy.pt"))
+        self.config, self.overrides = resolved_config(cfg), task_overrides()
+        self.network = isinstance(game, NetworkGame)
+        self.mon = Monitor(out_dir, solver, None if self.unbounded else settings.steps, self.learner.env_steps,
+                           progress=loop.progress)
         if reference is not None:
-            point.update(reference.judge(x, y))
-        history.append(point)
-        last_logged = steps
-        rate = mon.advance(steps, value=learner.value_estimate,
-                           **({"nash_conv": point["exact/nash_conv"]} if "exact/nash_conv" in point else {}))
-        mon.scalars(steps, {**{k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"},
-                            "train/env_steps_per_s": rate})
-        if final or steps >= next_fig:
-            figures(x, y, steps)
+            self.mon.value_chart()
 
-    def save() -> tuple[np.ndarray, np.ndarray, float | None]:
+        steps = self.learner.env_steps
+        self.start = {"env_steps": steps, "grad_steps": getattr(self.learner, "grad_steps", 0)}
+        self.next_eval = _next_multiple(steps, loop.eval_every)
+        self.next_ckpt = _next_multiple(steps, loop.checkpoint_every)
+        self.last_logged = self.history[-1]["env_steps"] if self.history else None  # in the history
+        self.last_point: dict | None = None  # the latest evaluation, logged or TensorBoard's only
+        self.last_figure = None
+        self.stopped, self.train_s = "steps", 0.0
+
+    # ---------------------------------------------------------------------------------------
+
+    def figures(self, x: np.ndarray, y: np.ndarray, steps: int) -> None:
+        """The policy and stage-value images of TensorBoard (single plants: the figures plot
+        against one holding time; a network's pair is network.png)."""
+        self.last_figure = steps
+        if self.network:
+            return
+        ref = self.reference
+        exact = self.exact_pair if ref is not None and ref.active else None
+        self.mon.figure("policy/acting_probability", policy_figure(x, y, exact, steps), steps)
+        Q = self.learner.stage_values()
+        V = matrix_game.solve_stage(torch.from_numpy(Q), self.game.forced)[0].numpy()
+        exact_u = ref.solution.relative_values if exact is not None else None
+        self.mon.figure("q/stage_values", stage_value_figure(Q, V, steps, exact=exact_u), steps)
+
+    def log_point(self, record: bool = True) -> None:
+        """Evaluate the current pair: TensorBoard's scalars and images, the bar, and (``record``)
+        the summary's history."""
+        steps = self.learner.env_steps
+        x, y = self.learner.policy()
+        point = {"env_steps": steps, **self.learner.diagnostics()}
+        if not self.network:
+            point.update({"policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)})
+        if self.reference is not None:
+            point.update(self.reference.judge(x, y))
+        if record:
+            self.history.append(point)
+            self.last_logged = steps
+        self.last_point = point
+        scalars = {k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"}
+        if "exact/value" in point and self.reference.value is not None:
+            scalars["exact/value_reference"] = self.reference.value
+        self.mon.scalars(steps, {**scalars, "train/env_steps_per_s": self.mon.rate(steps)})
+        self.advance_bar(steps)
+        self.figures(x, y, steps)
+
+    def advance_bar(self, steps: int) -> None:
+        """Move the bar, with the latest evaluation's exact NashConv (absolute and relative)."""
+        p = self.last_point or {}
+        postfix = {"value": self.learner.value_estimate}
+        if "exact/nash_conv" in p:
+            rel = p.get("exact/nash_conv_relative")
+            postfix["nash_conv"] = f"{p['exact/nash_conv']:.4g}" + ("" if rel is None else f" ({100 * rel:.3g}%)")
+        self.mon.advance(steps, **postfix)
+
+    def save(self) -> tuple[np.ndarray, np.ndarray, float | None]:
         """Checkpoint the current pair; returns it with its exact value."""
-        x, y = learner.policy()
-        value = _pair_value(game, x, y)
-        st = learner.state_dict()
-        if not loop.checkpoint_buffer:
+        x, y = self.learner.policy()
+        value = _pair_value(self.game, x, y)
+        st = self.learner.state_dict()
+        if not self.loop.checkpoint_buffer:
             st.pop("buffer", None)
-        save_checkpoint(ckpt_path, solver=solver, signature=game.signature(), fingerprint=game.fingerprint(),
-                        controller=x, attacker=y, value=value, learned_estimate=learner.value_estimate,
-                        objective=game.objective, config=config, overrides=overrides,
-                        state={"learner": st, "history": history})
+        save_checkpoint(self.ckpt_path, solver=self.solver, signature=self.game.signature(),
+                        fingerprint=self.game.fingerprint(), controller=x, attacker=y, value=value,
+                        learned_estimate=self.learner.value_estimate, objective=self.game.objective,
+                        config=self.config, overrides=self.overrides,
+                        state={"learner": st, "history": self.history})
         return x, y, value
 
-    t0 = time.perf_counter()
-    stopped = "steps"
-    while learner.env_steps < settings.steps:
-        if loop.time_limit is not None and time.perf_counter() - t0 >= loop.time_limit:
-            stopped = "time_limit"
-            break
-        learner.update()
-        if learner.env_steps >= next_eval:
-            next_eval = _next_multiple(learner.env_steps, every)
-            log_point()
-        if learner.env_steps >= next_ckpt:
-            next_ckpt = _next_multiple(learner.env_steps, ckpt_every)
-            save()
-    train_s = time.perf_counter() - t0
-    if last_logged != learner.env_steps:
-        log_point(final=True)
-    elif last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
-        figures(*learner.policy(), learner.env_steps)
-    x, y, value = save()
-    mon.close()
+    def run(self) -> tuple[Solution, dict]:
+        """The loop: update, evaluate and checkpoint on their schedules, to the step budget or the
+        time limit; then the final point, the final checkpoint and :meth:`summary`."""
+        learner, loop = self.learner, self.loop
+        t0 = time.perf_counter()
+        next_t = t0 + loop.eval_every_s
+        while learner.env_steps < self.settings.steps:
+            if loop.time_limit is not None and time.perf_counter() - t0 >= loop.time_limit:
+                self.stopped = "time_limit"
+                break
+            learner.update()
+            now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
+            if by_steps or now >= next_t:
+                self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
+                self.log_point(record=by_steps)
+                # since the last evaluation's start; an evaluation longer than the interval
+                # leaves a whole interval for training
+                next_t = now + loop.eval_every_s
+                if time.perf_counter() >= next_t:
+                    next_t = time.perf_counter() + loop.eval_every_s
+            elif now - self.mon.bar_t >= BAR_EVERY_S:
+                self.advance_bar(learner.env_steps)
+            if learner.env_steps >= self.next_ckpt:
+                self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
+                self.save()
+        self.train_s = time.perf_counter() - t0
+        if self.last_logged != learner.env_steps:
+            self.log_point()
+        elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
+            self.figures(*learner.policy(), learner.env_steps)
+        x, y, value = self.save()
+        self.mon.hparams(self.hparams(), self.metrics())
+        self.mon.close()
+        return self.summary(x, y, value)
 
-    sol = Solution(objective=game.objective, value=value, controller=x, attacker=y, solve_s=train_s)
-    extra = {
-        "env_steps": learner.env_steps,
-        "train_s": train_s,
-        "env_steps_per_s": (learner.env_steps - start["env_steps"]) / max(train_s, 1e-9),  # this run's own
-        "stopped": stopped,
-        "exact_value": reference.value if reference is not None else None,
-        "exact_reference": ("off" if reference is None else "ok" if reference.active else reference.failed),
-        "learned_estimate": learner.value_estimate,
-        **spec.report(learner, settings, train_s, start),
-        "history": history,
-    }
-    return sol, extra
+    def hparams(self) -> dict:
+        """The run's hyperparameters for TensorBoard: the solver, and the solver and game keys
+        set on the command line (those a sweep varies)."""
+        out: dict = {"solver": self.solver}
+        for o in self.overrides:
+            key, _, _ = o.lstrip("+~").partition("=")
+            if key.split(".")[0] not in ("solver", "game", "system", "seed") or key in _NOT_HPARAMS:
+                continue
+            value = OmegaConf.select(OmegaConf.create(self.config), key, default=None)
+            out[key] = value if isinstance(value, (bool, int, float, str)) else str(value)
+        return out
+
+    def metrics(self) -> dict:
+        """The final point's exact NashConv, absolute and relative (tags of its scalars)."""
+        p = self.history[-1] if self.history else {}
+        return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative")
+                if p.get(k) is not None and np.isfinite(p[k])}
+
+    def summary(self, x: np.ndarray, y: np.ndarray, value: float | None) -> tuple[Solution, dict]:
+        """The learned pair and the summary fields every learner reports."""
+        learner, reference, train_s = self.learner, self.reference, self.train_s
+        sol = Solution(objective=self.game.objective, value=value, controller=x, attacker=y, solve_s=train_s)
+        extra = {
+            "env_steps": learner.env_steps,
+            "train_s": train_s,
+            "env_steps_per_s": (learner.env_steps - self.start["env_steps"]) / max(train_s, 1e-9),  # this run's own
+            "stopped": self.stopped,
+            "exact_value": reference.value if reference is not None else None,
+            "exact_reference": ("off" if reference is None else "ok" if reference.active else reference.failed),
+            "learned_estimate": learner.value_estimate,
+            **self.spec.report(learner, self.settings, train_s, self.start),
+            "history": self.history,
+        }
+        return sol, extra
+
+
+_NOT_HPARAMS = {"solver.resume", "solver.progress", "solver.monitor_exact"}
+
+
+def train(cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str) -> tuple[Solution, dict]:
+    """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
+    the learned pair with the summary fields every learner reports (:class:`TrainingRun`)."""
+    return TrainingRun(cfg, game, out_dir, solver).run()
