@@ -380,6 +380,9 @@ class TrainingRun:
                 self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
                 self.save()
         self.train_s = time.perf_counter() - t0
+        if self.last_point is not None and self.last_point["env_steps"] == learner.env_steps != self.last_logged:
+            self.history.append(self.last_point)  # the run stopped right after a wall-time point: it is the final
+            self.last_logged = learner.env_steps
         if self.last_logged != learner.env_steps:
             self.log_point()
         elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
@@ -393,11 +396,14 @@ class TrainingRun:
         """The run's hyperparameters for TensorBoard: the solver, and the solver and game keys
         set on the command line (those a sweep varies)."""
         out: dict = {"solver": self.solver}
+        config = OmegaConf.create(self.config)
         for o in self.overrides:
-            key, _, _ = o.lstrip("+~").partition("=")
+            key, _, given = o.lstrip("+~").partition("=")
             if key.split(".")[0] not in ("solver", "game", "system", "seed") or key in _NOT_HPARAMS:
                 continue
-            value = OmegaConf.select(OmegaConf.create(self.config), key, default=None)
+            value = OmegaConf.select(config, key, default=None)
+            if OmegaConf.is_dict(value):  # a group's choice (game=network): its name
+                value = given
             out[key] = value if isinstance(value, (bool, int, float, str)) else str(value)
         return out
 
