@@ -1,5 +1,6 @@
 """Tabular Nash-Q: convergence, model-freeness, resume, and the adaptive Q-learning attacker."""
 
+import itertools
 import json
 import re
 
@@ -147,7 +148,7 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     bars = [line for line in proc.stderr.replace("\r", "\n").splitlines() if line.startswith("nash_q:")]
     assert 4 <= len(bars) <= 7 + 1.2 * summary["train_s"] + 2, bars
     elapsed = [int(m[1]) * 60 + int(m[2]) for b in bars if (m := re.search(r"\[(\d+):(\d+)", b))]
-    assert len(elapsed) == len(bars) and max(b - a for a, b in zip(elapsed, elapsed[1:])) <= 2, bars
+    assert len(elapsed) == len(bars) and max(b - a for a, b in itertools.pairwise(elapsed)) <= 2, bars
     assert "nash_conv=" in bars[-1] and "%)" in bars[-1]  # NashConv, absolute and relative
     for key in ("env_steps", "train_s", "exact_value", "value", "nash_conv", "checkpoint"):
         assert key in summary

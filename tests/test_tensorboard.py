@@ -1,7 +1,8 @@
 """What a training run leaves in TensorBoard, read back from a real run's event file: the tags, the
-points that wall time adds, the images' size, the exact value's reference line and the hparams;
+points that wall time adds, the images and their size, the exact value's reference line and the hparams;
 and the progress bar that moves between evaluations."""
 
+import itertools
 import json
 import time
 
@@ -36,9 +37,12 @@ def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp
     points = acc.Scalars("exact/nash_conv")
     steps = [p.step for p in points]
     assert steps == [20_000 * k for k in range(1, 9)]
-    # an image at every evaluation, of the size of TensorBoard's card (about 640 x 400)
+    # images at evaluations (the first and the final always; the others as far as drawing them
+    # takes at most a tenth of the run), of the size of TensorBoard's card (about 640 x 400)
     images = acc.Images("policy/acting_probability")
-    assert [i.step for i in images] == steps and len(acc.Images("q/stage_values")) == len(points)
+    shown = [i.step for i in images]
+    assert shown == sorted(set(shown)) and set(shown) <= set(steps) and {steps[0], steps[-1]} <= set(shown)
+    assert [i.step for i in acc.Images("q/stage_values")] == shown
     assert 560 <= images[-1].width <= 720 and 340 <= images[-1].height <= 460
     # the final point is the summary's (whose NashConv make_summary computes apart from the monitor)
     assert points[-1].value == pytest.approx(summary["nash_conv"], rel=1e-6, abs=1e-9)  # float32
@@ -83,7 +87,7 @@ def test_the_bar_moves_between_evaluations_and_eval_every_s_is_checked(tmp_path,
     _, extra = training.train(cfg, game, tmp_path / "run", "nash_q")
     assert len(extra["history"]) == 1
     times, steps = [m[0] for m in moves[:-1]], [m[1] for m in moves[:-1]]  # the last: the final evaluation's
-    assert len(times) >= extra["train_s"] / 2.0 - 1 and max(b - a for a, b in zip(times, times[1:])) <= 2.0
+    assert len(times) >= extra["train_s"] / 2.0 - 1 and max(b - a for a, b in itertools.pairwise(times)) <= 2.0
     assert steps == sorted(steps) and steps[0] > 0
     assert "nash_conv" not in moves[0][2] and "%)" in moves[-1][2]["nash_conv"]  # NashConv once evaluated
 

@@ -239,6 +239,7 @@ def _next_multiple(steps: int, every: int) -> int:
 
 
 BAR_EVERY_S = 1.0  # the progress bar moves at least this often, evaluated or not
+FIGURE_SHARE = 0.1  # the most of a run's time that TensorBoard's images may take
 
 
 class TrainingRun:
@@ -250,7 +251,8 @@ class TrainingRun:
     Evaluations come every ``solver.eval_every`` env steps (multiples of it, so the schedule
     survives a resume) and also once ``solver.eval_every_s`` seconds have passed since the last
     one. The step-scheduled points (and the final one) form ``history``, which a resume
-    reproduces exactly; the wall-time points go to TensorBoard only (docs/training.md).
+    reproduces exactly; the wall-time points go to TensorBoard only (docs/training.md). Each
+    point writes its images too, as long as they take at most ``FIGURE_SHARE`` of the run.
     """
 
     def __init__(self, cfg, game: SchedulingGame | NetworkGame, out_dir: Path, solver: str):
@@ -293,6 +295,7 @@ class TrainingRun:
         self.last_point: dict | None = None  # the latest evaluation, logged or TensorBoard's only
         self.last_figure = None
         self.stopped, self.train_s = "steps", 0.0
+        self.t0, self.figure_s = time.perf_counter(), 0.0  # the loop's start; seconds spent on images
 
     # ---------------------------------------------------------------------------------------
 
@@ -310,7 +313,7 @@ class TrainingRun:
         exact_u = ref.solution.relative_values if exact is not None else None
         self.mon.figure("q/stage_values", stage_value_figure(Q, V, steps, exact=exact_u), steps)
 
-    def log_point(self, record: bool = True) -> None:
+    def log_point(self, record: bool = True, final: bool = False) -> None:
         """Evaluate the current pair: TensorBoard's scalars and images, the bar, and (``record``)
         the summary's history."""
         steps = self.learner.env_steps
@@ -329,7 +332,13 @@ class TrainingRun:
             scalars["exact/value_reference"] = self.reference.value
         self.mon.scalars(steps, {**scalars, "train/env_steps_per_s": self.mon.rate(steps)})
         self.advance_bar(steps)
-        self.figures(x, y, steps)
+        # images at every point while drawing them (~0.3 s a pair on 2 cores) has taken at most
+        # FIGURE_SHARE of the run's time, and always at the first and the final point: Nash-Q's
+        # default evaluates twice a second, which images at every point would slow by half
+        now = time.perf_counter()
+        if final or self.last_figure is None or self.figure_s <= FIGURE_SHARE * (now - self.t0):
+            self.figures(x, y, steps)
+            self.figure_s += time.perf_counter() - now
 
     def advance_bar(self, steps: int) -> None:
         """Move the bar, with the latest evaluation's exact NashConv (absolute and relative)."""
@@ -358,7 +367,7 @@ class TrainingRun:
         """The loop: update, evaluate and checkpoint on their schedules, to the step budget or the
         time limit; then the final point, the final checkpoint and :meth:`summary`."""
         learner, loop = self.learner, self.loop
-        t0 = time.perf_counter()
+        self.t0 = t0 = time.perf_counter()
         next_t = t0 + loop.eval_every_s
         while learner.env_steps < self.settings.steps:
             if loop.time_limit is not None and time.perf_counter() - t0 >= loop.time_limit:
@@ -384,7 +393,7 @@ class TrainingRun:
             self.history.append(self.last_point)  # the run stopped right after a wall-time point: it is the final
             self.last_logged = learner.env_steps
         if self.last_logged != learner.env_steps:
-            self.log_point()
+            self.log_point(final=True)
         elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
             self.figures(*learner.policy(), learner.env_steps)
         x, y, value = self.save()
