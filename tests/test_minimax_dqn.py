@@ -95,7 +95,7 @@ def _hand_made_learner(game, trace_lambda):
 
 
 def _expected_targets(learner, rows, env):
-    """The Retrace(lambda) recursion of the module docstring, one environment, by hand."""
+    """The Retrace(lambda) recursion of docs/learners/minimax_dqn.md, one environment, by hand."""
     lam, Qt, Vt, xt, yt = learner.settings.trace_lambda, learner.Qt, learner.Vt, learner.xt, learner.yt
     rho = learner.rho
     out, G_next = [], None

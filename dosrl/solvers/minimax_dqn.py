@@ -1,62 +1,14 @@
 """Neural minimax-Q (minimax-DQN) for long truncations of G^N, built from TorchRL parts.
 
 One network maps features of the holding time to the whole ``m x n`` stage matrix
-``Q(tau, ., .)``. Learning is fitted minimax-Q iteration (Minimax-DQN, Fan et al. 2020): a
-*target* network is frozen for ``target_every`` gradient steps (``HardUpdate``), its stage games
-at every holding time ``0..N-1`` are solved exactly by the batched matrix-game solver, and the
-online network regresses on targets built from them. Parts: ``torchrl.modules.MLP`` in a
-``TensorDictModule``, a ``torchrl.data`` replay buffer on a time-major ``LazyTensorStorage``
-(``[time, env]``, so that trajectories can be followed), a ``LossModule`` holding the target
-parameters, and batched stepping of :class:`~dosrl.envs.SchedulingGameEnv` through its
-model-free sampler (no transition law is used anywhere).
-
-Targets (``solver.trace_lambda``). A one-step target propagates values by one step per target
-update, and the chains of a long truncation forget their past slowly (success probability ~0.01
-per step in ``game=lossy``), so one-step learning needs hundreds of target updates. The targets
-are therefore Retrace(lambda) returns (Munos et al. 2016) with the target network's stage
-equilibria as the target policy, recomputed over the whole buffer at every target update:
-
-    G_t = c_t - rho + eta [ V'(s_{t+1}) + kappa_{t+1} (G_{t+1} - Q'(s_{t+1}, a_{t+1})) ],
-    kappa = lambda min(1, pi(a|s) / mu(a|s)),   target_t = G_t - (V'(0) - rho),
-
-where ``mu`` is the behaviour probability of the played pair, ``kappa = 0`` across exploring
-restarts and at the newest transition, and ``V' = val Q'``. With ``lambda = 0`` this is the
-relative-value (RVI) target ``c + eta V'(s') - V'(0)`` of tabular Nash-Q. A multi-step return is
-``~1/(1-lambda)`` times as sensitive to the per-step offset ``rho`` as a one-step target, so
-``rho = V'(0)`` (RVI) would make the level unstable; ``rho`` is instead the one-step RVI level
-``val_a E[c + eta V'(s') | s = 0, a] - V'(0)``, estimated from the buffer's transitions out of
-``tau = 0`` (shrunk towards the target network where a cell has few samples). It does not depend
-on the level of ``V'`` (it is ``J~`` at the average-cost fixed point), and ``- (V'(0) - rho)``
-pins the level: ``V(0)`` estimates ``J~``.
-
-Regression (``solver.regression``). The network's input is a discrete holding time, so least
-squares over every stored target equals count-weighted least squares on the mean target of each
-visited ``(tau, a_c, a_a)`` cell. ``cells`` (default) regresses on those means with full-batch
-gradient steps: all of the buffer enters every step, with no minibatch noise, which the heavy
-tails of the returns otherwise make dominant. ``minibatch`` samples ``batch_size`` transitions
-from the replay buffer instead. The loss is the squared error, not Huber: the returns' noise is
-skewed (rare, very costly excursions), and a robust loss would learn a median rather than the
-expectation the Bellman equation needs.
-
-Scale of costs: ``tr(M f^tau(Pbar))`` and with it ``Q`` span orders of magnitude over the
-holding times. The network predicts ``(Q - mu(tau)) / sigma(tau)``, where ``mu`` and ``sigma``
-are the mean and standard deviation of the regression targets in log-spaced holding-time
-buckets, interpolated between buckets, recomputed at every target update and frozen in between
-(a per-state form of PopArt's target normalisation). Freezing them with the targets matters:
-statistics that track the targets at every gradient step feed back into the values they
-normalise, and made an earlier soft-update learner diverge in the mixing regime.
-
-Exploration: environment ``i`` of ``E`` plays its stage strategies epsilon-mixed with
-``eps^(1 + eps_alpha i / (E - 1))`` (Ape-X, Horgan et al. 2018), so that some environments cover
-the off-equilibrium cells while others, exploring little, keep the traces long; plus exploring
-restarts at uniformly drawn holding times. The learned policy is the stage equilibria of a Polyak
-average (rate ``policy_average`` per target update) of the online network's ``Q``, which smooths
-the iteration-to-iteration noise of fitted iteration.
-
-Variants (``solver.variant``): ``average`` (``eta = 1``), ``discounted`` (``eta < 1``; the
-relative form, whose ``V(0)`` is ``(1 - eta) V_eta(0) / (2 - eta)``, as in Nash-Q), ``double``
-(average cost; the online network picks the stage strategies, the previous target network scores
-them).
+``Q(tau, ., .)``, learned by fitted minimax-Q iteration (Minimax-DQN, Fan et al. 2020) from
+batched steps of :class:`~dosrl.envs.SchedulingGameEnv`'s model-free sampler alone: a target
+network frozen for ``target_every`` gradient steps (``HardUpdate``) with its stage games solved
+exactly, Retrace(lambda) targets over a time-major replay buffer (``solver.trace_lambda``), a
+level offset ``rho`` estimated at ``tau = 0``, regression on cell means (``solver.regression``),
+per-holding-time target normalisation frozen between target updates, and Ape-X exploration.
+The design, its equations and the reasons for each choice are in
+``docs/learners/minimax_dqn.md``.
 """
 
 from __future__ import annotations

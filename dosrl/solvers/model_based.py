@@ -1,34 +1,13 @@
 """Model-based learning of the equilibrium: estimate the game from what was seen, solve the
 estimate exactly, play it with exploration, repeat (``solver=model_based``).
 
-Built, like Nash-Q, from the environment's :class:`~dosrl.envs.TransitionSampler` alone: the
-learner sees state and action counts, the action masks, and sampled steps
-``(s, i, j) -> (s', cost)``; never ``lam``, ``lam_a``, a cost table or the transition law.
-
-* **The model.** For every visited cell ``(s, i, j)``, the counts of each next state seen from it
-  and the realised costs; the estimate is the empirical law ``P^(s' | s, i, j)`` and the mean
-  realised cost ``r^(s, i, j)``. Nothing about the game's form is assumed beyond that, so the
-  same learner serves single plants, multi-level games and any game the sampler exposes.
-  A cell not seen yet borrows the pooled law and mean cost of the cells seen at its state; a
-  state never stepped from is treated as transient (it returns to state 0), which changes no
-  value of a visited state, since no observed transition leads there.
-* **Solving.** Every ``solve_every`` env steps the estimated game
-  (:class:`~dosrl.stochastic_game.TabularGame`) is solved exactly by strategy iteration. The
-  pair returned (and judged) is the estimate's equilibrium.
-* **Optimism.** A cell seen fewer than ``min_visits`` times gets a confidence bonus
-  ``b = bonus * scale_s * (1 - visits / min_visits)`` (``scale_s``, the spread of the estimated
-  costs at its state): the controller plays the equilibrium of the game with costs ``r^ - b``
-  and the attacker that of ``r^ + b``, each biased in its own favour, so that each tries the
-  actions it knows too little about (the optimistic-Nash-VI idea of Bai & Jin, 2020). Once every
-  cell has ``min_visits`` samples the three games coincide.
-* **Playing.** ``n_envs`` environments play those strategies, epsilon-mixed with uniform
-  exploration decaying linearly, with exploring restarts (``reset_prob`` per step) at states
-  drawn where a sample reduces the estimate's error most: in proportion to the estimated
-  stationary law times the spread of the one-step target there (:meth:`ModelBased._restart_weights`).
-  Near the heavy-tail boundary the value at the shallow states depends on the estimates of many
-  deep states (their costs grow as fast as their probabilities fall), so a sample there is
-  worth more than another one on the equilibrium's path; measured on the paper's game at
-  ``lam_a = 0.35`` this halves the worst NashConv over seeds against uniform restarts.
+Built, like Nash-Q, from the environment's :class:`~dosrl.envs.TransitionSampler` alone
+(sampled steps ``(s, i, j) -> (s', cost)``; never ``lam``, ``lam_a``, a cost table or the
+transition law): the empirical law and mean cost of every visited cell form a
+:class:`~dosrl.stochastic_game.TabularGame`, solved exactly every ``solve_every`` env steps;
+optimism bonuses below ``min_visits`` visits and restarts allocated by
+:meth:`ModelBased._restart_weights` pick what to sample next. The design and its measurements
+are in ``docs/learners/model_based.md``.
 """
 
 from __future__ import annotations

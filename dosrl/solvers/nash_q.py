@@ -1,37 +1,16 @@
 """Tabular Nash-Q (minimax-Q) for G^N: the paper's model-free reference learner, vectorised.
 
 Both players learn one joint ``Q(s, nu, a)`` from sampled transitions of
-:class:`~dosrl.envs.SchedulingGameEnv` alone (through its model-free
+:class:`~dosrl.envs.SchedulingGameEnv` alone (its model-free
 :class:`~dosrl.envs.TransitionSampler`: no ``lam``, ``lam_a`` or transition tensors), and play
 the stage-game equilibria of ``Q`` (eq. policy, solved exactly by :mod:`dosrl.matrix_game`).
-``solver.algorithm`` picks how ``Q`` is learned:
-
-* ``variance_reduced`` (what ``auto`` picks for the average objective on one plant) —
-  :class:`VarianceReducedNashQ`: synchronous sweeps over every cell, the average cost in
-  stochastic-shortest-path form with a Newton step on the level, and variance-reduced targets.
-  Its error is that of a plain mean of many samples per cell, which the deep games of issue 11
-  need (``benchmarks/large_n_bound.py``).
-* ``online`` (``auto`` for the discounted objectives and for networks) — :class:`OnlineNashQ`:
-  at every iteration each of ``batch`` parallel environments plays the stage-game equilibrium,
-  epsilon-mixed with uniform exploration; the targets of the whole batch are averaged per
-  ``(s, nu, a)`` with ``index_add`` and applied with step sizes ``1 / n^omega`` from the visit
-  counts ``n``. The objectives below are its targets.
-
-Objectives (``solver.objective``), as ``online`` learns them (``variance_reduced``: the average
-cost only, see :class:`VarianceReducedNashQ`):
-
-* ``average`` (default) — relative-value (RVI) Nash-Q on the average cost ``J~``:
-  ``target = c + V(s') - V(0)``, where ``V(s) = val Q(s)``; ``V(0)`` converges to ``J~``.
-* ``discounted`` — the paper's discounted objective (eq. obja_2) with any ``eta``, learned in
-  relative form: ``target = c - V(0) + eta V(s')``. Its fixed point is the discounted ``Q``
-  shifted by ``V_eta(0) / (2 - eta)``, so the targets stay on the scale of a stage cost and
-  ``eta = 1 - 1e-8`` is usable; the normalised value is ``(1 - eta) V_eta(0) = (2 - eta) V(0)``.
-* ``discounted_plain`` — the textbook normalised form ``(1 - eta) c + eta V(s')``. Its level
-  moves by ``alpha (1 - eta)`` per update, so at ``eta = 1 - 1e-8`` it needs ~``1 / (1 - eta)``
-  updates per entry (docs/model.md, trap 5): kept to show why the relative forms are used.
-
-At ``N - 1`` both players are forced (eq. prob_Q): the learner sees it as a state whose action
-masks allow one action each, and ``V(N-1) = Q(N-1, forced)``.
+``solver.algorithm`` picks how: :class:`VarianceReducedNashQ` (synchronous, variance-reduced
+sweeps on the average cost in stochastic-shortest-path form) or :class:`OnlineNashQ` (parallel
+environments, epsilon-mixed equilibria, ``1 / n^omega`` steps, with the ``average``,
+``discounted`` and ``discounted_plain`` objectives); :func:`NashQ` builds the one ``auto``
+selects. At ``N - 1`` both players are forced (eq. prob_Q), a state whose action masks allow one
+action each. The design, the objectives' targets and why they take these forms are in
+``docs/learners/nash_q.md``.
 """
 
 from __future__ import annotations
@@ -250,39 +229,12 @@ class OnlineNashQ(TabularNashQ):
 class VarianceReducedNashQ(TabularNashQ):
     """Synchronous, variance-reduced Nash-Q on the average cost, in stochastic-shortest-path form.
 
-    Model-free as :class:`OnlineNashQ`: only sampled transitions, but of every cell ``(s, i, j)``
-    in every sweep (the sampler steps any state, as exploring restarts use it), so nothing needs
-    exploring and the deep holding times are sampled as often as the shallow ones.
-
-    *The fixed point.* With holding time 0 as the reference state, the relative values are the
-    costs until the next return to 0, less ``J`` per step (the average cost as a stochastic
-    shortest path, Bertsekas, *Dynamic Programming and Optimal Control* II, sec. 5.3)::
-
-        Q(s, i, j) = E[c + 1{s' != 0} V(s')] - J,    V(s) = val Q(s),    V(0) = 0.
-
-    Relative value iteration's ``V(0)`` would instead have to settle around a renewal cycle that
-    is nearly periodic at deep thresholds, ~``T^2`` sweeps for a cycle of ``T`` steps; here a
-    value has propagated once it has been carried to the next return, ~``T`` sweeps.
-
-    *The level: Newton's method on* ``V_J(0) = 0``. For fixed strategies ``V_J(0)`` falls with
-    slope ``W(0)``, the expected number of steps to return to 0, learned from the same samples,
-    ``W(s, i, j) = 1 + E[1{s' != 0} x(s')' W(s') y(s')]``. After every sweep ``J += V(0) / W(0)``
-    and ``Q -= dJ W`` (the first-order change of the values), so ``V(0)`` stays at 0 and the level
-    and the relative values are those of one Bellman equation: the deep games need that
-    consistency to 0.01% (``benchmarks/large_n_bound.py``).
-
-    *Variance reduction* (Wainwright 2019, "Variance-reduced Q-learning is minimax optimal"). In
-    epochs ``e = 0, 1, ...``: the reference ``V_bar = val Q`` at the epoch's start; ``g``, the mean
-    of ``c + 1{s' != 0} V_bar(s')`` over ``M_e = 64 * 2^e`` sampled successors per cell; then
-    ``L`` sweeps of ``K`` fresh successors per cell::
-
-        Q <- Q + alpha (g - J + mean 1{s' != 0} (V - V_bar)(s') - Q).
-
-    The recentred target's noise scales with ``V - V_bar``, which shrinks as the epochs settle,
-    so ``Q`` carries the error of ``g``, a plain mean of ``M_e`` samples (Q-learning's
-    ``1/n^omega`` steps average like ~``2 n^omega`` samples). ``L`` is three observed mean
-    return times ``W(0)`` (at least 100 sweeps), so it follows the game's depth. The first-epoch
-    sample count, the doubling, ``K`` and ``alpha`` are constants, not tuned per game.
+    Model-free as :class:`OnlineNashQ`, but every sweep samples every cell ``(s, i, j)``, so
+    nothing needs exploring. The fixed point is ``Q(s, i, j) = E[c + 1{s' != 0} V(s')] - J`` with
+    ``V(0) = 0``; the level ``J`` takes a Newton step ``J += V(0) / W(0)`` after every sweep
+    (``W``, the learned return time to 0), and the targets are variance-reduced in epochs of
+    ``FIRST_EPOCH_SAMPLES * 2^e`` reference samples per cell (Wainwright 2019). The derivation and
+    why each step is needed: ``docs/learners/nash_q.md`` (section ``VarianceReducedNashQ``).
     """
 
     FIRST_EPOCH_SAMPLES = 64  # successors per cell in the first epoch's reference mean; doubled every epoch
