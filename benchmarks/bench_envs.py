@@ -1,4 +1,4 @@
-"""Monte Carlo throughput of both environments (issue: environments).
+"""Monte Carlo throughput of both environments (docs/results/envs.md).
 
 Targets on 2 CPU cores: >= 5e7 env-steps/s for SchedulingGameEnv inside the Monte Carlo
 evaluator and >= 1e7 for NetworkedControlEnv (2-state plant), so that the paper's T = 1e6

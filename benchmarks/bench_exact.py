@@ -1,4 +1,4 @@
-"""Speed of the exact solver and of the batched 2x2 matrix-game solver (issue: foundation).
+"""Speed of the exact solver and of the batched 2x2 matrix-game solver (docs/results/exact.md).
 
 Targets: exact average-cost solve of the paper game <= 5 ms per lam_a, the 13-point sweep
 lam_a = 0.30..0.90 <= 0.2 s, N = 10,000 on a marginally stable plant <= 1 s, and >= 1e7

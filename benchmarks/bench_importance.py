@@ -1,4 +1,4 @@
-"""Importance-sampled regenerative Monte Carlo against the plain estimator (issue: rare-event MC).
+"""Importance-sampled regenerative Monte Carlo against the plain estimator (docs/results/importance.md).
 
 For the paper's system at every lam_a of Section 5 and both environments, with the budget
 ``T = 1e6`` steps and the exact equilibrium pair, prints the estimate of ``eval.method=auto``

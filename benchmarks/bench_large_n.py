@@ -1,4 +1,4 @@
-"""Both learners on the large-N family, judged by the exact solver (issue 11).
+"""Both learners on the large-N family, judged by the exact solver (docs/results/large_n.md).
 
 For each game of a seeded draw (``benchmarks/large_n_family.py``): ``N``, the exact controller
 threshold, and the NashConv of the pair each learner returns, as a fraction of the exact value
@@ -42,7 +42,7 @@ from dosrl.solvers.nash_q import NashQ, NashQSettings  # noqa: E402
 
 LEARNERS = {"nash_q": (NashQ, NashQSettings), "minimax_dqn": (MinimaxDQN, DQNSettings)}
 TARGET = 0.02
-PUBLISHED = RESULTS / "large_n"  # the defaults' results, which the README quotes (.json, .png)
+PUBLISHED = RESULTS / "large_n"  # the defaults' results, which docs/results/large_n.md quotes (.json, .png)
 
 
 def default_settings(name: str, seed: int, changes: dict | None = None):

@@ -3,7 +3,7 @@ SciPy's HiGHS (one LP per game and player) measured in the same run, and the acc
 
     python benchmarks/bench_matrix_game.py
 
-Targets (issue 12): 3x3 >= 1e6 games/s, 4x4 >= 3e5, up to 16x16 >= 1e4.
+Targets (docs/results/matrix_game.md): 3x3 >= 1e6 games/s, 4x4 >= 3e5, up to 16x16 >= 1e4.
 """
 
 from __future__ import annotations

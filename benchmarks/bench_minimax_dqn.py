@@ -1,11 +1,11 @@
-"""Minimax-DQN against the exact solver and tabular Nash-Q (issue: neural minimax-Q).
+"""Minimax-DQN against the exact solver and tabular Nash-Q (docs/results/minimax_dqn.md).
 
 Targets: paper system, N = 50, lam_a in {0.4, 0.6}: NashConv <= 1% of the exact value; the
 large-N setting (system=integrator game=lossy game.N=5000): NashConv <= 2% within 10 minutes on
 2 CPU cores, with tabular Nash-Q under the same wall-clock budget shown to be worse. Prints
 env-steps/s and gradient-steps/s, and says which targets are missed.
 
-    python benchmarks/bench_minimax_dqn.py                          # the issue's budgets (~25 min)
+    python benchmarks/bench_minimax_dqn.py                          # docs/results/minimax_dqn.md's budgets (~25 min)
     python benchmarks/bench_minimax_dqn.py --paper-s 60 --large-s 150   # shorter budgets
 """
 
@@ -82,7 +82,7 @@ def main() -> None:
     g = game_of(["system=integrator", "game=lossy", "game.N=5000"])
     ex = solve(g)
     dqn_report(g, args.large_s, DQNSettings(**long), "N = 5000", 0.02)
-    # the online algorithm, against which the README's comparison was measured (the default for this
+    # the online algorithm, against which docs/results/minimax_dqn.md's comparison was measured (the default for this
     # objective, variance_reduced, is measured on the large-N family: bench_large_n.py)
     nq = NashQ(SchedulingGameEnv(g, seed=1), NashQSettings(algorithm="online", steps=10**12, eps_decay_steps=10**9,
                                                             reset_prob=0.1, seed=args.seed))

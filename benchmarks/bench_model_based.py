@@ -1,4 +1,4 @@
-"""Model-based learning against tabular Nash-Q: NashConv against env steps (issue: model-based).
+"""Model-based learning against tabular Nash-Q: NashConv against env steps (docs/results/model_based.md).
 
 For the paper's game at lam_a = 0.35, 0.4, 0.5, 0.9 and the multi-level game, prints
 
@@ -8,7 +8,7 @@ For the paper's game at lam_a = 0.35, 0.4, 0.5, 0.9 and the multi-level game, pr
 * ``solver=nash_q`` with its defaults, one seed: the same steps-to-1%, and the sample ratio;
 
 and draws NashConv / J~ against env steps for both learners, log axes, one panel per game
-(written with ``--out PATH``; the README's figure is ``benchmarks/results/model_based_vs_nash_q.png``).
+(written with ``--out PATH``; docs/results/model_based.md shows ``benchmarks/results/model_based_vs_nash_q.png``).
 
     python benchmarks/bench_model_based.py --out benchmarks/results/model_based_vs_nash_q.png   # everything, ~6 min
     python benchmarks/bench_model_based.py --quick     # lam_a = 0.4 only, 3 seeds, Nash-Q to 1e8
@@ -43,7 +43,7 @@ GAMES = {
     "paper, lam_a = 0.9": ["game.lam_a=0.9"],
     "multilevel": ["game=multilevel"],
 }
-BUDGET = 1_000_000  # the issue's sample budget
+BUDGET = 1_000_000  # the sample budget of docs/results/model_based.md
 TARGET = 0.01
 FLOOR = 1e-6  # NashConv 0 drawn at this height on the log axis
 
@@ -83,7 +83,7 @@ def model_based_curve(game, value, seed, max_steps):
 
 
 def nash_q_curve(game, value, max_steps, algorithm="online"):
-    # online by default: the README's first sample ratios were measured against it
+    # online by default: the sample ratios of docs/results/model_based.md (2026-12-13) were measured against it
     learner = NashQ(SchedulingGameEnv(game, seed=1), defaults(NashQSettings, "nash_q", steps=max_steps,
                                                               algorithm=algorithm))
     marks = sorted({int(m) for m in np.geomspace(1e6, max_steps, 16)} | {max_steps})
@@ -112,7 +112,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=None, help="model-based seeds per game (default 6, quick 3)")
     ap.add_argument("--out", default=None, help="write the figure (PNG) here (default: print only)")
     ap.add_argument("--nash-q-algorithm", default="online", choices=("online", "variance_reduced"),
-                    help="the Nash-Q compared against (default online, as the README's first table was measured)")
+                    help="the Nash-Q compared against (default online, as docs/results/model_based.md's "
+                         "first table was measured)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     games = {k: v for k, v in GAMES.items() if not args.quick or k == "paper, lam_a = 0.4"}

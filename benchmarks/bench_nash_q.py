@@ -1,6 +1,6 @@
-"""Tabular Nash-Q on the paper's game (issue: Nash-Q).
+"""Tabular Nash-Q on the paper's game (docs/results/nash_q.md).
 
-Prints: throughput (target >= 1e7 env-steps/s on 2 cores; the issue quotes ~500/s for
+Prints: throughput (target >= 1e7 env-steps/s on 2 cores; docs/results/nash_q.md quotes ~500/s for
 OpenSpiel's tabular learner on this game, the ratio is against that figure), NashConv against
 env steps for each learning objective at lam_a = 0.4 (the hard, mixing regime), and the default
 run (conf/solver/nash_q.yaml) at every lam_a in 0.35..0.90: NashConv relative to the exact value
@@ -28,7 +28,7 @@ from dosrl.evaluate import evaluate_pair, nash_conv, thresholds
 from dosrl.solvers.exact import solve
 from dosrl.solvers.nash_q import NashQ, NashQSettings
 
-OPENSPIEL_STEPS_PER_S = 500.0  # the issue's measurement of OpenSpiel's MultiagentQLearner here
+OPENSPIEL_STEPS_PER_S = 500.0  # the measured rate of OpenSpiel's MultiagentQLearner here (docs/results/nash_q.md)
 
 
 def game_at(lam_a):

@@ -1,6 +1,6 @@
 """How far the general tabular solver (``dosrl.stochastic_game``) scales on product state spaces.
 
-Groundwork for networks of plants (issue: network games): K copies of the paper's plant share a
+Groundwork for networks of plants (docs/results/stochastic_game.md): K copies of the paper's plant share a
 channel, the controller polls one sensor per step (or none), the jammer attacks one link (or
 none), and the state is the vector of holding times, ``N^K`` states with ``(K + 1)^2`` action
 pairs each. The game is built here as a plain ``TabularGame`` for timing only (per-link
@@ -9,7 +9,7 @@ the ``game=network`` contract.
 
 Prints, per size: states, cells, transitions, the solve time and its strategy iterations, and
 the NashConv of the solution by the solver's own best responses (a consistency check; 0 up to
-rounding). Targets the network issue sets: K = 2, N = 50 <= 1 s; K = 3, N = 30 <= 60 s.
+rounding). Targets (docs/results/stochastic_game.md): K = 2, N = 50 <= 1 s; K = 3, N = 30 <= 60 s.
 
     python benchmarks/bench_stochastic_game.py            # K = 2 (N = 20, 50), K = 3 (N = 10, 20, 30)
     python benchmarks/bench_stochastic_game.py --quick    # K = 2, N = 50 only

@@ -1,4 +1,4 @@
-"""A seeded family of deep-holding-time games G^N, each with its exact equilibrium (issue 11).
+"""A seeded family of deep-holding-time games G^N, each with its exact equilibrium (docs/results/large_n.md).
 
 Every game is a plant and a 2x2 game of the paper's kind, drawn so that the equilibrium reaches
 holding times in the tens to thousands, the regime in which the learners' large-N defaults have

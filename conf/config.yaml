@@ -32,7 +32,7 @@ hydra:
         dosrl -m key=v1,v2                              a multirun sweep, one job per value
     footer: |-
       Scoring a checkpoint by Monte Carlo: python -m dosrl.evaluate checkpoint=PATH (--help there).
-      Docs: README.md and docs/model.md.
+      Docs: docs/configuration.md (every key) and docs/model.md.
     template: |-
       ${hydra.help.header}
 

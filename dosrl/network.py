@@ -18,7 +18,7 @@ times ``(tau_1, ..., tau_K)``, each in ``0..N-1``, and the states are numbered i
 
 With ``K = 1`` and ``max_tx = max_jam = 1`` this is the paper's game with ``force_last = false``.
 
-Separation (README, "Networks of plants"): the plants share nothing but the channel, so given any
+Separation (docs/networks.md, "Separation, plant by plant"): the plants share nothing but the channel, so given any
 scheduling pair that depends on the holding times only, plant ``k``'s estimation error is driven
 by its own arrivals, and the paper's argument (Theorem 1, eq. obja) applies plant by plant: each
 ``u_k = -F_k xhat_k`` is optimal and the closed loop's average cost is ``sum_k tr(S_k Q_k) + J~``.

@@ -1,4 +1,4 @@
-"""`python -m dosrl.evaluate` as the README runs it."""
+"""`python -m dosrl.evaluate` as docs/evaluation.md runs it."""
 
 import json
 import subprocess

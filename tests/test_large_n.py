@@ -1,4 +1,4 @@
-"""The large-N family (benchmarks/large_n_family.py) and the learners' adaptive level (issue 11)."""
+"""The large-N family (benchmarks/large_n_family.py) and the learners' adaptive level (docs/results/large_n.md)."""
 
 import numpy as np
 import pytest

@@ -37,7 +37,7 @@ def test_bitmasks_are_the_subsets_in_increasing_order():
 
 
 def test_law_of_a_step_matches_a_direct_enumeration():
-    """Every cell's successor law and stage cost, written out link by link from the issue's rules."""
+    """Every cell's successor law and stage cost, written out link by link from docs/networks.md's rules."""
     g = network(f"game.plants=[null,{SCALAR},null]", "game.N=4", "game.max_tx=2", "game.max_jam=2",
                 "game.lam=[0.9,0.8,0.7]", "game.lam_a=[0.3,0.2,0.1]", "game.c_s=[1,2,3]", "game.c_a=[4,5,6]")
     tab = g.tabular()

@@ -1,5 +1,5 @@
 """How precisely a learner must know each game of the large-N family, and what that costs in
-one-step samples (issue 11): an oracle estimate from the exact solution, independent of any learner.
+one-step samples (docs/results/large_n.md): an oracle estimate from the exact solution, independent of any learner.
 
 A tabular one-step learner estimates every cell ``Q(s, i, j)`` from its targets
 ``a_ij + c(s') + h(s') - J``, whose next state ``s'`` is ``0`` (arrival, probability ``p_ij``) or

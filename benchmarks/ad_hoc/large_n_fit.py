@@ -1,5 +1,5 @@
 """Can minimax-DQN's network hold each large-N game's equilibrium? An oracle for its function class
-(issue 11): the learner's own regression, given the exact ``Q*`` as its targets.
+(docs/results/large_n.md): the learner's own regression, given the exact ``Q*`` as its targets.
 
 For each game of a family draw this builds :class:`~dosrl.solvers.minimax_dqn.MinimaxDQN` at its
 default settings (``bench_large_n.build``, plus ``--set`` changes), hands it the exact stage matrices ``Q*`` (eq. policy,

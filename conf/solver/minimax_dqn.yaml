@@ -1,5 +1,5 @@
 # Neural minimax-Q (minimax-DQN): fitted minimax-Q iteration with Retrace(lambda) targets, built
-# from TorchRL parts. See dosrl/solvers/minimax_dqn.py and the README's minimax-DQN section.
+# from TorchRL parts. See docs/learners/minimax_dqn.md.
 name: minimax_dqn
 variant: null           # null: game.objective | average (RVI) | discounted (relative form, eta) | double (online picks, target scores)
 eta: null               # must be null or game.eta: the learned pair is judged under game.eta

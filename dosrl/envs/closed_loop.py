@@ -177,7 +177,7 @@ class NetworkedControlEnv(SchedulingGameEnv):
     each with its own filter and controller: the hidden states are ``x_k`` and
     ``sensor_estimate_k``, the controller's predictions ``("controller", "estimate_k")``, and
     ``true_tau`` is the uncapped holding-time vector (``*B x K``). Its average cost is
-    ``sum_k tr(S_k Q_k) + J~`` (separation, plant by plant: README, "Networks of plants")."""
+    ``sum_k tr(S_k Q_k) + J~`` (separation, plant by plant: docs/networks.md)."""
 
     def __init__(self, game: SchedulingGame | NetworkGame, batch_size=(), device="cpu", seed: int | None = None,
                  initial_distribution=None, horizon: int | None = None):
