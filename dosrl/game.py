@@ -29,7 +29,7 @@ import torch
 from . import checks, renewal
 from .errors import ConfigError
 from .game_protocol import BestResponse, PairAnalysis, PairEvaluation, mean_levels, thresholds
-from .stochastic_game import TabularGame
+from .stochastic_game import TabularGame, objective_eta
 from .system import LinearSystem, condition20_threshold, cost_table, finite_horizon_riccati, kalman_posterior_sequence
 
 __all__ = ["SchedulingGame", "make_game", "sinr_success", "game_from_config", "fingerprint_diff", "OBJECTIVES"]
@@ -149,7 +149,7 @@ class SchedulingGame(PairAnalysis):
 
     # -- the Game protocol: exact analysis of stationary pairs (policies [N, k], unchecked) -----
     def _eta(self, eta: float | None) -> float:
-        return (1.0 if self.objective == "average" else self.eta) if eta is None else float(eta)
+        return objective_eta(self.objective, self.eta) if eta is None else float(eta)
 
     def evaluate_pair(self, x: np.ndarray, y: np.ndarray, eta: float | None = None) -> PairEvaluation:
         """Exact value, relative values, stationary law and rates of a stationary pair: one banded solve."""
@@ -220,7 +220,7 @@ class SchedulingGame(PairAnalysis):
         T.sum_duplicates()
         T.eliminate_zeros()
         return TabularGame(self.stage_cost(), T, self.allowed_actions("controller"), self.allowed_actions("attacker"),
-                           eta=1.0 if self.objective == "average" else self.eta)
+                           eta=objective_eta(self.objective, self.eta))
 
     def signature(self) -> dict:
         """What a policy must match to be played in this game: ``N`` and the action counts."""

@@ -44,7 +44,7 @@ import scipy.sparse as sp
 from . import checks
 from .errors import ConfigError
 from .game_protocol import BestResponse, PairAnalysis, PairEvaluation
-from .stochastic_game import TabularGame, chain_values, mdp_policy_iteration, stationary_distribution
+from .stochastic_game import TabularGame, chain_values, mdp_policy_iteration, objective_eta, stationary_distribution
 from .system import LinearSystem, condition20_threshold, cost_table, make_system
 
 __all__ = [
@@ -199,7 +199,7 @@ class NetworkGame(PairAnalysis):
 
     @property
     def eta_objective(self) -> float:
-        return 1.0 if self.objective == "average" else self.eta
+        return objective_eta(self.objective, self.eta)
 
     def tabular(self) -> TabularGame:
         """The whole game as a :class:`~dosrl.stochastic_game.TabularGame` (``S m n`` cells)."""

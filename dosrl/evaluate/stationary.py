@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..game_protocol import PLAYERS, Game, NashConv, PairEvaluation, thresholds
 from ..renewal import chain_values, mdp_policy_iteration, stationary_distribution
+from ..stochastic_game import objective_eta as _objective_eta
 
 __all__ = [
     "chain_values",
@@ -36,8 +37,9 @@ __all__ = [
 
 
 def objective_eta(game: Game) -> float:
-    """The ``eta`` the stationary objectives use: 1 for the average cost, else ``game.eta``."""
-    return 1.0 if game.objective == "average" else game.eta
+    """The ``eta`` the stationary objectives use: 1 for the average cost, else ``game.eta``
+    (:func:`dosrl.stochastic_game.objective_eta` of the game's objective)."""
+    return _objective_eta(game.objective, game.eta)
 
 
 def check_policy(game: Game, p, player: str) -> np.ndarray:
