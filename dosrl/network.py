@@ -18,7 +18,7 @@ times ``(tau_1, ..., tau_K)``, each in ``0..N-1``, and the states are numbered i
 
 With ``K = 1`` and ``max_tx = max_jam = 1`` this is the paper's game with ``force_last = false``.
 
-Separation (README, "Networks of plants"): the plants share nothing but the channel, so given any
+Separation (docs/networks.md, "Separation, plant by plant"): the plants share nothing but the channel, so given any
 scheduling pair that depends on the holding times only, plant ``k``'s estimation error is driven
 by its own arrivals, and the paper's argument (Theorem 1, eq. obja) applies plant by plant: each
 ``u_k = -F_k xhat_k`` is optimal and the closed loop's average cost is ``sum_k tr(S_k Q_k) + J~``.
@@ -44,7 +44,7 @@ import scipy.sparse as sp
 from . import checks
 from .errors import ConfigError
 from .game_protocol import BestResponse, PairAnalysis, PairEvaluation
-from .stochastic_game import TabularGame, chain_values, mdp_policy_iteration, stationary_distribution
+from .stochastic_game import TabularGame, chain_values, mdp_policy_iteration, objective_eta, stationary_distribution
 from .system import LinearSystem, condition20_threshold, cost_table, make_system
 
 __all__ = [
@@ -199,7 +199,7 @@ class NetworkGame(PairAnalysis):
 
     @property
     def eta_objective(self) -> float:
-        return 1.0 if self.objective == "average" else self.eta
+        return objective_eta(self.objective, self.eta)
 
     def tabular(self) -> TabularGame:
         """The whole game as a :class:`~dosrl.stochastic_game.TabularGame` (``S m n`` cells)."""
