@@ -138,7 +138,8 @@ class SchedulingGame(PairAnalysis):
         c, V = state_cost, V_next
         return self.action_cost[None] + p * (c[0] + V[0]) + (1.0 - p) * (c[nxt] + V[nxt])[:, None, None]
 
-    def pair_chain(self, x: np.ndarray, y: np.ndarray, stage: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def pair_chain(self, x: np.ndarray, y: np.ndarray,
+                   stage: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The holding-time chain of a stationary pair: expected stage cost ``r_s`` and arrival
         probability ``q_s`` in every state (from ``s`` the chain moves to 0 with ``q_s``, else
         to ``n(s)``)."""

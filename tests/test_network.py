@@ -59,7 +59,8 @@ def test_law_of_a_step_matches_a_direct_enumeration():
                 nxt = [0 if arrive[k] else min(tau[k] + 1, 3) for k in range(3)]
                 law[np.ravel_multi_index(nxt, g.state_shape)] += p
                 cost += p * sum(g.state_costs[k, nxt[k]] for k in range(3))
-            cost += sum(g.c_s[k] for k in range(3) if ca[i] >> k & 1) - sum(g.c_a[k] for k in range(3) if cj[j] >> k & 1)
+            cost += sum(g.c_s[k] for k in range(3) if ca[i] >> k & 1)
+            cost -= sum(g.c_a[k] for k in range(3) if cj[j] >> k & 1)
             row = (s * len(ca) + i) * len(cj) + j
             np.testing.assert_allclose(T[row], law, atol=1e-15)
             assert tab.cost[s, i, j] == pytest.approx(cost, rel=1e-12)
@@ -79,7 +80,8 @@ def test_independent_links_decouple_into_single_plant_games():
     for k, sysov in enumerate([[], ["system.A=[[1.1]]", "system.B=[[1.0]]", "system.C=[[1.0]]", "system.Q=[[1.0]]",
                                     "system.R=[[0.5]]", "system.W=[[1.0]]", "system.U=[[0.1]]"]]):
         single = build_model([*sysov, "game.force_last=false", "game.N=25", f"game.lam={g.lam[k]}",
-                              f"game.lam_a={g.lam_a[k]}", f"game.c_s={g.c_s[k]}", f"game.c_a={g.c_a[k]}"], warn=False)[1]
+                              f"game.lam_a={g.lam_a[k]}", f"game.c_s={g.c_s[k]}", f"game.c_a={g.c_a[k]}"],
+                             warn=False)[1]
         parts.append(solve_stationary(single).value)
     assert solve(g).value == pytest.approx(sum(parts), rel=1e-9)
 

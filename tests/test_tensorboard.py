@@ -64,7 +64,8 @@ def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp
     assert {m.name.tag for m in experiment.metric_infos} == {"exact/nash_conv", "exact/nash_conv_relative"}
     start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
     assert start.hparams["solver"].string_value == "nash_q"
-    assert start.hparams["game.lam_a"].number_value == 0.5 and start.hparams["solver.eval_every_s"].number_value == 0.001
+    assert start.hparams["game.lam_a"].number_value == 0.5
+    assert start.hparams["solver.eval_every_s"].number_value == 0.001
     assert start.hparams["solver.algorithm"].string_value == "online" and "solver.progress" not in start.hparams
 
 

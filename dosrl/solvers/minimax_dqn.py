@@ -81,7 +81,8 @@ class DQNSettings(LearnerSettings):
     warmup_steps: int = 100_000
     grad_clip: float = 10.0
     policy_average: float = 0.1  # Polyak rate, per target update, of the Q whose equilibria are the policy
-    level_fraction: float = 0.0  # share of the environments that measure the average-cost level (average, double); 0: off
+    # share of the environments that measure the average-cost level (average, double); 0: off
+    level_fraction: float = 0.0
     seed: int = 0
 
     def validate(self) -> DQNSettings:
@@ -102,7 +103,8 @@ class DQNSettings(LearnerSettings):
         self.trace_lambda = checks.number("solver.trace_lambda", self.trace_lambda, 0.0, 1.0)
         self.validate_exploration()
         if self.batch_size > self.buffer_size:
-            raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than solver.buffer_size = {self.buffer_size}")
+            raise ConfigError(f"solver.batch_size = {self.batch_size} is larger than "
+                              f"solver.buffer_size = {self.buffer_size}")
         if self.buffer_size < 2 * self.n_envs:
             raise ConfigError(f"solver.buffer_size = {self.buffer_size} must hold at least two steps of all "
                               f"solver.n_envs = {self.n_envs} environments (>= {2 * self.n_envs})")
@@ -138,9 +140,11 @@ class StateCoding:
     costs grow with the deepest holding time)."""
 
     def __init__(self, state_shape, fourier: int, device, fourier_linear: int = 0):
-        self.K, self.N, self.fourier, self.fourier_linear = len(state_shape), int(state_shape[0]), fourier, fourier_linear
+        self.K, self.N = len(state_shape), int(state_shape[0])
+        self.fourier, self.fourier_linear = fourier, fourier_linear
         if any(int(d) != self.N for d in state_shape):
-            raise ValueError(f"minimax-DQN needs the same truncation on every link, got state shape {tuple(state_shape)}")
+            raise ValueError(f"minimax-DQN needs the same truncation on every link, "
+                             f"got state shape {tuple(state_shape)}")
         self.strides = torch.as_tensor([self.N ** (self.K - 1 - k) for k in range(self.K)], device=device)
 
     @property

@@ -41,7 +41,8 @@ __all__ = ["NashQSettings", "NashQ", "TabularNashQ", "OnlineNashQ", "VarianceRed
 
 OBJECTIVES = ("average", "discounted", "discounted_plain")
 ALGORITHMS = ("auto", "variance_reduced", "online")
-ONLINE_ONLY = ("batch", "omega", "eps_start", "eps_end", "eps_decay_steps", "reset_prob")  # variance_reduced ignores them
+# the settings of online Nash-Q that variance_reduced ignores
+ONLINE_ONLY = ("batch", "omega", "eps_start", "eps_end", "eps_decay_steps", "reset_prob")
 # Q and the visit counts (float64), and the batched stage solver's working set at every state
 TABLE_BYTES_PER_CELL = 8 * 12
 
@@ -77,8 +78,9 @@ class NashQSettings(LearnerSettings):
         self.omega = checks.number("solver.omega", self.omega, 0.5, 1.0, low_open=True)
         self.validate_exploration()
         if self.algorithm == "variance_reduced" and self.level_fraction > 0:
-            raise ConfigError(f"solver.level_fraction = {self.level_fraction} is a setting of solver.algorithm = online "
-                              "(variance_reduced finds its level by a Newton step); set it to 0")
+            raise ConfigError(f"solver.level_fraction = {self.level_fraction} is a setting of "
+                              "solver.algorithm = online (variance_reduced finds its level by a Newton step); "
+                              "set it to 0")
         return self
 
     def algorithm_for(self, state_shape: tuple) -> str:
@@ -381,6 +383,7 @@ class QLearningAttacker(SamplingLearner):
         a_a = sample_actions(greedy_table, self.tau, eps, self.gen)
         tau_next, cost, _, a_a = self.sampler.step(self.tau, a_c, a_a)
         target = cost + V[tau_next] - V[0]
-        self.Q = averaged_update(self.Q.view(-1), self.counts, self.tau * self.n + a_a, target, s.omega).view(self.N, self.n)
+        Q = averaged_update(self.Q.view(-1), self.counts, self.tau * self.n + a_a, target, s.omega)
+        self.Q = Q.view(self.N, self.n)
         self.env_steps += self.tau.shape[0]
         self.tau, _ = exploring_restarts(tau_next, s.reset_prob, self.N, self.gen)
