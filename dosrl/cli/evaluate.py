@@ -8,13 +8,24 @@ prediction beside it.
 A checkpoint is scored on its own game, rebuilt from the resolved config stored in it and
 checked against its fingerprint; ``system.*``/``game.*`` overrides on this command line move it
 to another game (whose policies must still fit).
+
+``eval.json`` goes into the run directory and, for a checkpoint, beside it as
+``<stem>.eval-<env>-<hash>.json`` (:func:`checkpoint_eval_path`), or to ``eval.out`` where that
+is given (docs/evaluation.md, "Where eval.json goes"). The report ends with the verdict
+(:func:`dosrl.cli.report.verdict`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import time
+import warnings
+from pathlib import Path
 
 import hydra
+from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 from ..checkpoint import CheckpointError, check_fingerprint, check_signature, load_checkpoint
@@ -26,9 +37,9 @@ from ..policies import random_policy, threshold_policy
 from ..solvers.nash_q import NashQSettings, QLearningAttacker
 from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
 from .kinds import kind_of
-from .report import format_eval, write_outputs
+from .report import format_eval, verdict, write_outputs
 
-__all__ = ["evaluate_command", "mc_report", "model_of_checkpoint", "main"]
+__all__ = ["evaluate_command", "mc_report", "model_of_checkpoint", "eval_out", "checkpoint_eval_path", "main"]
 
 ATTACKERS = ("policy", "best_response", "q_learning")
 
@@ -92,7 +103,68 @@ def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacke
     ev_cfg = plain(ev_cfg)
     out = kind_of(game).monte_carlo(game, x, y, ev_cfg, device)
     out.update({"nash_conv": nash, "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000))})
+    out.update(verdict(out))
     return out
+
+
+def eval_out(cfg: DictConfig) -> Path | None:
+    """``eval.out``, the file ``eval.json`` is written to besides the run directory (None when not
+    given; relative to the directory the command runs in). A path that is a directory, or lies
+    inside a file or an unwritable folder, is refused before anything runs."""
+    text = cfg.eval.get("out")
+    if text is None or str(text) == "":
+        return None
+    text = str(text)
+    path = Path(to_absolute_path(text))
+    if text.endswith(("/", os.sep)) or path.is_dir():
+        raise ConfigError(f"eval.out = {text!r} is a directory: eval.out takes a file path for eval.json "
+                          f"(e.g. {text.rstrip('/' + os.sep)}/eval.json)")
+    folder = next(p for p in path.parents if p.exists())  # the filesystem root always exists
+    if not folder.is_dir():
+        raise ConfigError(f"eval.out = {text!r} lies inside {folder}, which is a file: eval.out takes a file path "
+                          "in a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"eval.out = {text!r}: the folder {folder} is not writable")
+    return path
+
+
+def checkpoint_eval_path(cfg: DictConfig) -> Path:
+    """Where the copy of ``eval.json`` beside ``checkpoint=`` goes: ``<stem>.eval-<env>-<hash>.json``.
+    The hash is that of what the evaluation computes besides the checkpoint (``eval.*`` but
+    ``eval.out``, the device, the command line's system/game overrides): evaluations of one
+    checkpoint never overwrite each other (nor the ``eval.json`` that ``post_eval`` leaves in its
+    run directory), and the same evaluation run again rewrites its own file."""
+    ckpt = Path(to_absolute_path(str(cfg.checkpoint)))
+    settings = {k: v for k, v in plain(cfg.eval).items() if k != "out"}
+    key = json.dumps({"eval": settings, "device": str(cfg.get("device", "cpu")),
+                      "model": sorted(_model_overrides(task_overrides()))}, sort_keys=True, default=str)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:8]
+    return ckpt.with_name(f"{ckpt.stem}.eval-{settings.get('env', 'scheduling')}-{digest}.json")
+
+
+def write_eval(cfg: DictConfig, out: dict) -> list[str]:
+    """Write ``eval.json`` into the run directory and at ``eval.out`` or, for a checkpoint, beside it
+    (a checkpoint folder that cannot be written to gets one warning); the report's lines naming them."""
+    here = write_outputs(run_dir(), out, "eval.json")
+    lines = [f"  eval: {here}"]
+    target = eval_out(cfg)
+    if target is not None:
+        try:
+            write_outputs(target.parent, out, target.name)
+        except OSError as exc:
+            raise ConfigError(f"eval.out = {str(cfg.eval.out)!r} could not be written ({exc.strerror or exc}); "
+                              f"the run directory's copy is {here}") from None
+        lines.append(f"  eval: {target}  (eval.out)")
+    elif cfg.get("checkpoint"):
+        target = checkpoint_eval_path(cfg)
+        try:
+            write_outputs(target.parent, out, target.name)
+        except OSError as exc:
+            warnings.warn(f"eval.json is not written beside the checkpoint ({target.parent}: {exc.strerror or exc}); "
+                          f"it is in the run directory: {here}", stacklevel=2)
+        else:
+            lines.append(f"  eval: {target}  (beside the checkpoint)")
+    return lines
 
 
 def adaptive_attacker_run(cfg, game, controller, source: str) -> dict:
@@ -117,10 +189,10 @@ def adaptive_attacker_run(cfg, game, controller, source: str) -> dict:
         "q_learning_steps": learner.env_steps,
         "q_learning_s": learn_s,
     })
-    write_outputs(run_dir(), out, "eval.json")
+    where = write_eval(cfg, out)
     print(format_eval(out), flush=True)
     print(f"  learned attacker reaches {learned_value:.6g} of the exact best response {br_value:.6g}", flush=True)
-    print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
+    print("\n".join(where), flush=True)
     return out
 
 
@@ -131,6 +203,7 @@ def evaluate_command(cfg: DictConfig) -> dict:
     mode = str(cfg.eval.attacker)
     if mode not in ATTACKERS:
         raise ConfigError(f"eval.attacker = {mode!r} is not one of {list(ATTACKERS)}")
+    eval_out(cfg)  # refused before the run, not after it
     data = load_checkpoint(cfg.checkpoint) if cfg.get("checkpoint") else None
     system, game = model_of_checkpoint(data, cfg, cfg.checkpoint) if data is not None else build(cfg)
     kind = kind_of(game)
@@ -145,9 +218,9 @@ def evaluate_command(cfg: DictConfig) -> dict:
     else:
         return adaptive_attacker_run(cfg, game, x, source)
     out = mc_report(game, x, y, cfg.eval, source, nash, device=str(cfg.get("device", "cpu")), attacker=mode)
-    write_outputs(run_dir(), out, "eval.json")
+    where = write_eval(cfg, out)
     print(kind.format_eval(out), flush=True)
-    print(f"  eval: {run_dir() / 'eval.json'}", flush=True)
+    print("\n".join(where), flush=True)
     return out
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..checkpoint import atomic_write_npz
 from ..network import NetworkGame
-from .report import time_line
+from .report import EVAL_REFERENCE, nash_conv_text, time_line, value_lines, verdict_lines
 
 __all__ = ["write_network_files", "format_network_report", "format_network_eval", "POLICY_FILE"]
 
@@ -43,13 +43,7 @@ def format_network_report(summary: dict, game: NetworkGame) -> str:
     lines = [
         f"dosrl — {summary['solver']} solution of a network of K = {game.K} plants (N = {game.N}: "
         f"{game.n_states:,} states, max_tx = {game.max_tx}, max_jam = {game.max_jam}, objective = {game.objective})",
-        f"  value J~ (this pair)     {summary['value']:.6g}",
-    ]
-    if summary.get("exact_value") is not None:
-        lines.append(f"  exact value (solver)     {summary['exact_value']:.6g}")
-    lines += [
-        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  (sum_k tr(S_k Q_k) = {summary['lqg_constant']:.6g} + J~)",
-        f"  NashConv                 {summary['nash_conv']:.3g}",
+        *value_lines(summary, "sum_k tr(S_k Q_k)"),
         f"  p_transmit per link      {links}",
         f"  p_attack per link        {jams}",
         time_line(summary),
@@ -72,7 +66,8 @@ def format_network_eval(r: dict) -> str:
         f"{', '.join(f'{p:.4f}' for p in r['p_transmit_exact'])})",
         f"  p_attack per link      {', '.join(f'{p:.4f}' for p in r['p_attack'])}  (exact "
         f"{', '.join(f'{p:.4f}' for p in r['p_attack_exact'])})",
-        f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
+        f"  NashConv               {nash_conv_text(r['nash_conv'], r.get('exact_value'), EVAL_REFERENCE)}",
         f"  speed                  {r['steps_per_s']:.3g} env-steps/s",
+        *verdict_lines(r),
     ]
     return "\n".join(lines)

@@ -13,7 +13,8 @@ from ..evaluate import policy_summary
 from ..game import SchedulingGame
 from ..game_protocol import Game
 
-__all__ = ["make_summary", "write_levels_figure", "format_report", "format_eval", "format_seconds", "time_line", "write_outputs"]
+__all__ = ["make_summary", "write_levels_figure", "format_report", "format_eval", "format_seconds", "time_line",
+           "write_outputs", "value_lines", "nash_conv_text", "verdict", "verdict_lines", "EVAL_REFERENCE"]
 
 
 def format_seconds(s: float) -> str:
@@ -78,6 +79,35 @@ def time_line(summary: dict) -> str:
                else ""))
 
 
+def nash_conv_text(nash_conv: float | None, reference: float | None, of: str) -> str:
+    """NashConv in absolute units and as a percentage of ``|reference|``, the exact value it is
+    read against (``of`` names it): ``0.0123  (0.00159% of the exact J~ 774.6)``."""
+    if nash_conv is None:
+        return "-"
+    if not reference or not np.isfinite(reference):
+        return f"{nash_conv:.3g}"
+    return f"{nash_conv:.3g}  ({100 * nash_conv / abs(reference):.3g}% of {of} {reference:.6g})"
+
+
+def value_lines(summary: dict, constant: str) -> list[str]:
+    """The report's lines of the pair's value, the exact and learned ones, the closed-loop cost
+    (``constant`` names the LQG constant: ``tr(SQ)``, a network's sum) and NashConv, as a
+    percentage of the exact value where the run has one (else of this pair's value)."""
+    exact = summary.get("exact_value")
+    lines = [f"  value J~ (this pair)     {summary['value']:.6g}"]
+    if exact is not None:
+        lines.append(f"  exact value (solver)     {exact:.6g}")
+    if summary.get("learned_estimate") is not None:
+        lines.append(f"  learner's own estimate   {summary['learned_estimate']:.6g}")
+    # an exact solve's pair is the equilibrium: its value is the exact one
+    reference, of = ((exact, "the exact J~") if exact is not None else
+                     (summary["value"], "the exact J~" if summary["solver"] == "exact" else "this pair's J~"))
+    return lines + [
+        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  ({constant} = {summary['lqg_constant']:.6g} + J~)",
+        f"  NashConv                 {nash_conv_text(summary['nash_conv'], reference, of)}",
+    ]
+
+
 def _fmt(v) -> str:
     return "-" if v is None else str(v)
 
@@ -92,15 +122,7 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
         f"  Pbar (posterior)         {np.array2string(Pbar, precision=4).replace(chr(10), chr(10) + ' ' * 27)}",
         f"  condition (20)           {'holds' if game.bounded else 'FAILS: the untruncated game is unbounded'}"
         f" (guaranteed success {game.guaranteed_success:.4g} vs 1 - 1/rho(A)^2 = {game.condition20:.4g})",
-        f"  value J~ (this pair)     {summary['value']:.6g}",
-    ]
-    if summary.get("exact_value") is not None:
-        lines.append(f"  exact value (solver)     {summary['exact_value']:.6g}")
-    if summary.get("learned_estimate") is not None:
-        lines.append(f"  learner's own estimate   {summary['learned_estimate']:.6g}")
-    lines += [
-        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  (tr(SQ) = {summary['lqg_constant']:.6g} + J~)",
-        f"  NashConv                 {summary['nash_conv']:.3g}",
+        *value_lines(summary, "tr(SQ)"),
         f"  p_transmit, p_attack     {summary['p_transmit']:.4f}, {summary['p_attack']:.4f}",
         *([f"  mean level (c, a)        {summary['mean_level_controller']:.4f}, {summary['mean_level_attacker']:.4f}"]
           if summary.get("mean_level_controller") is not None and game.success.shape != (2, 2) else []),
@@ -175,7 +197,7 @@ def format_eval(r: dict) -> str:
                         if r.get("z_score_untruncated") is not None else ""))
     lines += [
         f"  p_transmit, p_attack   {r['p_transmit']:.4f}, {r['p_attack']:.4f}",
-        f"  NashConv               {'-' if r['nash_conv'] is None else format(r['nash_conv'], '.3g')}",
+        f"  NashConv               {nash_conv_text(r['nash_conv'], r.get('exact_value'), EVAL_REFERENCE)}",
         f"  speed                  {r['steps_per_s']:.3g} env-steps/s ({format_seconds(r['seconds'])})",
     ]
     if r.get("tilt") is not None:
@@ -189,4 +211,68 @@ def format_eval(r: dict) -> str:
         else:
             lines.append(f"  warning: {100 * r['rare_state_share']:.1f}% of the value sits in rarely visited states; "
                          "raise eval.T or use eval.method=importance")
-    return "\n".join(lines)
+    return "\n".join(lines + verdict_lines(r))
+
+
+# what the evaluation's NashConv is a percentage of: the scored pair's exact value, under the
+# objective its NashConv is judged by
+EVAL_REFERENCE = "this pair's exact J~"
+# the agreement the verdict asks for, in standard errors; and the factor between the measured and
+# the predicted standard error past which it says they disagree
+VERDICT_Z, STDERR_FACTOR = 3.0, 2.0
+
+
+def verdict(r: dict) -> dict:
+    """The verdict keys of ``eval.json`` (docs/evaluation.md, "The verdict"): whether the exact
+    prediction lies within :data:`VERDICT_Z` standard errors of the Monte Carlo estimate.
+
+    ``verdict`` is ``"agrees"``, ``"disagrees"`` or None (no standard error: one environment);
+    ``verdict_z`` the z-score it read, against ``verdict_reference`` (the closed loop of one
+    plant does not cap the holding time at ``N - 1``: its prediction is
+    ``predicted_cost_untruncated``); ``verdict_stderr`` how that standard error was estimated
+    (``"delta_method"``: importance sampling's ratio estimator over the independent
+    environments; ``"batch_means"``: the plain estimators' environment means); ``stderr_ratio``
+    the measured standard error over ``predicted_stderr`` (importance sampling; else None).
+    """
+    untruncated = r.get("env") == "closed_loop" and r.get("z_score_untruncated") is not None
+    z = r["z_score_untruncated"] if untruncated else r.get("z_score")
+    if z is not None and np.isnan(z):
+        z = None
+    predicted, measured = r.get("predicted_stderr"), r.get("stderr")
+    ratio = (measured / predicted if predicted and measured is not None and np.isfinite(measured) else None)
+    return {
+        "verdict": None if z is None else "agrees" if abs(z) <= VERDICT_Z else "disagrees",
+        "verdict_z": z,
+        "verdict_reference": "predicted_cost_untruncated" if untruncated else "predicted_cost",
+        "verdict_stderr": "delta_method" if r.get("method") == "importance" else "batch_means",
+        "stderr_ratio": ratio,
+    }
+
+
+def verdict_lines(r: dict) -> list[str]:
+    """The evaluation's last line, the verdict (and, where the measured and the predicted
+    standard errors differ by more than :data:`STDERR_FACTOR`, a line that says so)."""
+    v = verdict(r)
+    how = (f"s.e. by the delta method (ratio estimator) over {r['batch']:,} environments"
+           if v["verdict_stderr"] == "delta_method" else f"s.e. by batch means over {r['batch']:,} environments")
+    what = ("the exact prediction for uncapped holding times" if v["verdict_reference"] == "predicted_cost_untruncated"
+            else "the exact prediction")
+    if v["verdict"] is None:
+        line = f"  verdict: none (no standard error with {r['batch']:,} environment(s): raise eval.batch)"
+    else:
+        inside = v["verdict"] == "agrees"
+        line = (f"  verdict: {'agrees with' if inside else 'DISAGREES with'} {what} (z = {v['verdict_z']:+.2f}, "
+                f"{'within' if inside else 'outside'} {VERDICT_Z:g} s.e.; {how})")
+    lines = [line]
+    ratio = v.get("stderr_ratio")
+    if ratio is not None and not 1 / STDERR_FACTOR <= ratio <= STDERR_FACTOR:
+        head = (f"  note: the measured s.e. {r['stderr']:.3g} is {ratio:.2g}x the s.e. the exact second moments "
+                f"predict ({r['predicted_stderr']:.3g}), more than {STDERR_FACTOR:g}x apart: ")
+        if r.get("env") == "closed_loop":  # importance_variance is the holding-time chain's alone
+            lines.append(head + "the prediction is the holding-time chain's, without the plant's noise and the "
+                         "holding times past N-1, so on the closed loop the measured one is the one to read")
+        else:
+            by_predicted = (f"; with the predicted s.e., z = {v['verdict_z'] * ratio:+.2f}"
+                            if v["verdict_z"] is not None else "")
+            lines.append(head + f"the measured one is not yet settled (raise eval.T){by_predicted}")
+    return lines
