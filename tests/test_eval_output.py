@@ -111,22 +111,46 @@ def test_eval_out_and_nash_conv_percentage(solved):
     assert (tmp / "abs.json").is_file() and beside(summary) == before
 
 
-@pytest.mark.parametrize("case", ["into_file", "below_file", "directory", "slash"])
-def test_bad_eval_out_is_refused(solved, case):
+def test_bad_eval_out_is_refused(solved):
     tmp, _, summary = solved
     (tmp / "afile").write_text("x")
-    (tmp / "adir").mkdir(exist_ok=True)
-    value = {"into_file": "afile/eval.json", "below_file": "afile/a/b/eval.json", "directory": "adir",
-             "slash": "newdir/"}[case]
     listing = sorted(p.name for p in tmp.iterdir())
     before = beside(summary)
-    proc = run_eval(tmp, f"bad_{case}", f"checkpoint={summary['checkpoint']}", "eval.T=20000", f"eval.out={value}")
+    proc = run_eval(tmp, "bad", f"checkpoint={summary['checkpoint']}", "eval.T=20000", "eval.out=afile/eval.json")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "eval.out" in lines[0] and value in lines[0] and "Traceback" not in proc.stderr
+    assert len(lines) == 1 and "eval.out = 'afile/eval.json'" in lines[0] and "Traceback" not in proc.stderr
     assert sorted(p.name for p in tmp.iterdir()) == listing  # no run directory, no eval.out
-    assert (tmp / "afile").read_text() == "x" and not any((tmp / "adir").iterdir())
-    assert beside(summary) == before
+    assert (tmp / "afile").read_text() == "x" and beside(summary) == before
+
+
+@pytest.mark.parametrize("value, words", [
+    ("afile/a/b/eval.json", "which is a file"), ("adir", "is a directory"), ("newdir/", "is a directory"),
+])
+def test_eval_out_that_is_no_file_path_is_refused(tmp_path, monkeypatch, value, words):
+    from dosrl.cli.evaluate import eval_out
+    from dosrl.cli.hydra_config import compose
+    from dosrl.errors import ConfigError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    with pytest.raises(ConfigError, match=words) as err:
+        eval_out(compose([f"eval.out={value}"], config_name="evaluate"))
+    assert f"eval.out = '{value}'" in str(err.value) and "\n" not in str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"] and not any((tmp_path / "adir").iterdir())
+    assert eval_out(compose(["eval.out=adir/x/eval.json"], config_name="evaluate")) == tmp_path / "adir/x/eval.json"
+    assert eval_out(compose([], config_name="evaluate")) is None
+
+
+def test_learner_report_reads_nash_conv_against_the_exact_value():
+    from dosrl.cli.report import value_lines
+
+    s = {"solver": "nash_q", "value": 110.0, "exact_value": 100.0, "learned_estimate": 108.0, "nash_conv": 2.5,
+         "closed_loop_cost": 115.0, "lqg_constant": 5.0}
+    assert value_lines(s, "tr(SQ)")[-1].split(None, 1)[1] == "2.5  (2.5% of the exact J~ 100)"
+    alone = {**s, "exact_value": None}  # no exact reference: this pair's own value
+    assert value_lines(alone, "tr(SQ)")[-1].split(None, 1)[1] == "2.5  (2.27% of this pair's J~ 110)"
 
 
 def test_closed_loop_verdict_reads_the_untruncated_prediction(solved):
