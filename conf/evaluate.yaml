@@ -17,8 +17,8 @@ eval:
                      # per step, fast) | kernel (the environments' step kernels)
   tilt: null         # eval.method=importance/auto: arrival probabilities scaled by this, in (0, 1]; null: the tilt
                      # minimising the estimator's exact variance
-  out: null          # a file path for eval.json (relative: to where the command runs); null: beside the checkpoint,
-                     # as <stem>.eval-<env>-<hash>.json. A copy always goes into the run directory.
+  out: null          # a file path for eval.json (relative: to where the command runs); null: eval.json beside the
+                     # checkpoint (the latest evaluation of it). A copy always goes into the run directory.
   q_learning:        # eval.attacker=q_learning: the attacker learns its reply by RVI Q-learning
     steps: 50000000
     batch: 100000
@@ -53,7 +53,7 @@ hydra:
                           | importance (regenerative, tilted channel) | fused (one draw per step) | kernel
         eval.tilt         importance sampling's arrival-probability scale in (0, 1]; null: chosen exactly
         eval.burn_in      steps discarded first (null: 0 for scheduling, 200 for closed_loop)
-        eval.out          a file path for eval.json (null: beside the checkpoint, <stem>.eval-<env>-<hash>.json)
+        eval.out          a file path for eval.json (null: eval.json beside the checkpoint)
       Writes eval.json into the run directory, and at eval.out or beside the checkpoint. The report ends with the
       verdict: the exact prediction within 3 standard errors of the estimate or not, and how the s.e. was estimated.
 

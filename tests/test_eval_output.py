@@ -6,6 +6,7 @@ import math
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,11 +36,12 @@ def solved(tmp_path_factory):
     return tmp, proc.stdout, json.loads((tmp / "run" / "summary.json").read_text())
 
 
-def beside(summary) -> list:
+def beside(summary) -> dict | None:
+    """The eval.json beside the checkpoint, or None."""
     from pathlib import Path
 
-    ckpt = Path(summary["checkpoint"])
-    return sorted(ckpt.parent.glob(f"{ckpt.stem}.eval-*.json"))
+    path = Path(summary["checkpoint"]).with_name("eval.json")
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def test_solve_report_prints_nash_conv_as_a_percentage(solved):
@@ -56,10 +58,8 @@ def test_eval_json_beside_the_checkpoint_with_the_verdict(solved):
     proc = run_eval(tmp, "ev1", f"checkpoint={summary['checkpoint']}", "eval.T=100000", "eval.method=fused")
     assert proc.returncode == 0, proc.stderr
     here = json.loads((tmp / "ev1" / "eval.json").read_text())
-    new = [p for p in beside(summary) if p not in before]
-    assert len(new) == 1 and new[0].name.startswith("policy.eval-scheduling-")
-    assert json.loads(new[0].read_text()) == here
-    assert str(new[0]) in proc.stdout
+    assert before is None and beside(summary) == here
+    assert str(Path(summary["checkpoint"]).with_name("eval.json")) in proc.stdout
     # the verdict, derived here from the estimate, its standard error and the prediction
     z = (here["avg_cost"] - here["predicted_cost"]) / here["stderr"]
     assert here["verdict_z"] == pytest.approx(z)
@@ -71,17 +71,15 @@ def test_eval_json_beside_the_checkpoint_with_the_verdict(solved):
     (line,) = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith("verdict:")]
     assert ("agrees with the exact prediction" if here["verdict"] == "agrees" else "DISAGREES") in line
     assert f"z = {z:+.2f}" in line and "batch means over 10,000 environments" in line
-    # the same evaluation again rewrites its own file; another one writes beside it
+    # the same evaluation again gives the same file; another one replaces it
     assert run_eval(tmp, "ev2", f"checkpoint={summary['checkpoint']}", "eval.T=100000",
                     "eval.method=fused").returncode == 0
-    assert [p for p in beside(summary) if p not in before] == new
     again = json.loads((tmp / "ev2" / "eval.json").read_text())
-    assert json.loads(new[0].read_text()) == again and again["avg_cost"] == here["avg_cost"]  # same seed
+    assert beside(summary) == again and again["avg_cost"] == here["avg_cost"]  # same seed
     proc = run_eval(tmp, "ev3", f"checkpoint={summary['checkpoint']}", "eval.T=50000", "eval.method=importance")
     assert proc.returncode == 0, proc.stderr
-    assert len([p for p in beside(summary) if p not in before]) == 2
-    assert json.loads(new[0].read_text()) == again
     imp = json.loads((tmp / "ev3" / "eval.json").read_text())
+    assert beside(summary) == imp
     assert imp["method"] == "importance" and imp["verdict_stderr"] == "delta_method"
     assert imp["stderr_ratio"] == pytest.approx(imp["stderr"] / imp["predicted_stderr"])
     assert "s.e. by the delta method" in proc.stdout

@@ -49,10 +49,12 @@ def test_checkpoint_keeps_its_game_and_takes_overrides(tmp_path, checkpoint):
 
 
 def test_threshold_pair_and_best_response(tmp_path):
-    proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "policy.attacker=5", "game.lam_a=0.6", "eval.T=200000")
+    proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "policy.attacker=5", "game.lam_a=0.6",
+                    "eval.T=200000")
     assert proc.returncode == 0, proc.stderr
     pair = json.loads((tmp_path / "eval" / "eval.json").read_text())
-    proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "game.lam_a=0.6", "eval.attacker=best_response", "eval.T=200000")
+    proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "game.lam_a=0.6",
+                    "eval.attacker=best_response", "eval.T=200000")
     assert proc.returncode == 0, proc.stderr
     br = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert pair["method"] == br["method"] == "fused"

@@ -9,16 +9,14 @@ A checkpoint is scored on its own game, rebuilt from the resolved config stored 
 checked against its fingerprint; ``system.*``/``game.*`` overrides on this command line move it
 to another game (whose policies must still fit).
 
-``eval.json`` goes into the run directory and, for a checkpoint, beside it as
-``<stem>.eval-<env>-<hash>.json`` (:func:`checkpoint_eval_path`), or to ``eval.out`` where that
-is given (docs/evaluation.md, "Where eval.json goes"). The report ends with the verdict
+``eval.json`` goes into the run directory and, for a checkpoint, beside it
+(:func:`checkpoint_eval_path`), or to ``eval.out`` where that is given (docs/evaluation.md,
+"Where eval.json goes"). The report ends with the verdict
 (:func:`dosrl.cli.report.verdict`).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import time
 import warnings
@@ -129,17 +127,10 @@ def eval_out(cfg: DictConfig) -> Path | None:
 
 
 def checkpoint_eval_path(cfg: DictConfig) -> Path:
-    """Where the copy of ``eval.json`` beside ``checkpoint=`` goes: ``<stem>.eval-<env>-<hash>.json``.
-    The hash is that of what the evaluation computes besides the checkpoint (``eval.*`` but
-    ``eval.out``, the device, the command line's system/game overrides): evaluations of one
-    checkpoint never overwrite each other (nor the ``eval.json`` that ``post_eval`` leaves in its
-    run directory), and the same evaluation run again rewrites its own file."""
-    ckpt = Path(to_absolute_path(str(cfg.checkpoint)))
-    settings = {k: v for k, v in plain(cfg.eval).items() if k != "out"}
-    key = json.dumps({"eval": settings, "device": str(cfg.get("device", "cpu")),
-                      "model": sorted(_model_overrides(task_overrides()))}, sort_keys=True, default=str)
-    digest = hashlib.sha256(key.encode()).hexdigest()[:8]
-    return ckpt.with_name(f"{ckpt.stem}.eval-{settings.get('env', 'scheduling')}-{digest}.json")
+    """Where the copy of ``eval.json`` beside ``checkpoint=`` goes: ``eval.json`` in the
+    checkpoint's folder. It holds the latest evaluation of the checkpoints there (it replaces the
+    one ``post_eval`` left); ``eval.out`` keeps an evaluation elsewhere."""
+    return Path(to_absolute_path(str(cfg.checkpoint))).with_name("eval.json")
 
 
 def write_eval(cfg: DictConfig, out: dict) -> list[str]:

@@ -82,8 +82,8 @@ class NetworkKind(Kind):
 
     def check_evaluation(self, data, mode) -> None:
         if data is None:
-            raise ConfigError("a network game is evaluated from a checkpoint (checkpoint=PATH); policy=threshold|random "
-                              "are single-plant policies")
+            raise ConfigError("a network game is evaluated from a checkpoint (checkpoint=PATH); "
+                              "policy=threshold|random are single-plant policies")
         if mode == "q_learning":
             raise ConfigError("eval.attacker=q_learning is for single-plant games; for a network use policy or "
                               "best_response")

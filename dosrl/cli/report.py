@@ -74,7 +74,8 @@ def write_levels_figure(out: Path, solver: str, game: SchedulingGame, x: np.ndar
 
 def time_line(summary: dict) -> str:
     """The report's line of solve or training time (with the env steps and what stopped a learner)."""
-    return (f"  {'train time ' if 'train_s' in summary else 'solve time '}              {format_seconds(summary['solve_s'])}"
+    what = "train time " if "train_s" in summary else "solve time "
+    return (f"  {what}              {format_seconds(summary['solve_s'])}"
             + (f"  ({summary['env_steps']:.3g} env steps, stopped by {summary['stopped']})" if "env_steps" in summary
                else ""))
 
@@ -103,7 +104,8 @@ def value_lines(summary: dict, constant: str) -> list[str]:
     reference, of = ((exact, "the exact J~") if exact is not None else
                      (summary["value"], "the exact J~" if summary["solver"] == "exact" else "this pair's J~"))
     return lines + [
-        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  ({constant} = {summary['lqg_constant']:.6g} + J~)",
+        f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  "
+        f"({constant} = {summary['lqg_constant']:.6g} + J~)",
         f"  NashConv                 {nash_conv_text(summary['nash_conv'], reference, of)}",
     ]
 
@@ -126,7 +128,8 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
         f"  p_transmit, p_attack     {summary['p_transmit']:.4f}, {summary['p_attack']:.4f}",
         *([f"  mean level (c, a)        {summary['mean_level_controller']:.4f}, {summary['mean_level_attacker']:.4f}"]
           if summary.get("mean_level_controller") is not None and game.success.shape != (2, 2) else []),
-        f"  thresholds (c, a)        {_fmt(summary['thresholds']['controller'])}, {_fmt(summary['thresholds']['attacker'])}",
+        f"  thresholds (c, a)        {_fmt(summary['thresholds']['controller'])}, "
+        f"{_fmt(summary['thresholds']['attacker'])}",
         time_line(summary),
     ]
     if game.success.shape != (2, 2):
@@ -140,7 +143,8 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
     mu = summary.get("_stationary")
     shown = _states_that_matter(ctrl, att, mu)
     multi = game.success.shape != (2, 2)
-    head = "  state  P(nu!=0)  P(a!=0)" + ("  level c  level a" if multi else "") + ("   P(state)" if mu is not None else "")
+    head = ("  state  P(nu!=0)  P(a!=0)" + ("  level c  level a" if multi else "")
+            + ("   P(state)" if mu is not None else ""))
     lines += ["", head]
     for s in shown:
         row = f"  {s:5d}  {1 - ctrl[s, 0]:8.4f}  {1 - att[s, 0]:7.4f}"
@@ -150,7 +154,8 @@ def format_report(summary: dict, game: SchedulingGame) -> str:
             row += f"   {mu[s]:9.3g}"
         lines.append(row)
     if shown[-1] < game.N - 1:
-        lines.append(f"  ... states {shown[-1] + 1}..{game.N - 1} play as state {shown[-1]}" + (" (N-1 forced)" if game.force_last else ""))
+        lines.append(f"  ... states {shown[-1] + 1}..{game.N - 1} play as state {shown[-1]}"
+                     + (" (N-1 forced)" if game.force_last else ""))
     if summary.get("checkpoint"):
         lines += ["", f"  checkpoint: {summary['checkpoint']}"]
     return "\n".join(lines)
@@ -187,12 +192,14 @@ def format_eval(r: dict) -> str:
         f"  Monte Carlo cost       {r['avg_cost']:.6g} +- {r['stderr']:.3g}  ({r['steps']} steps, {r['batch']} envs, "
         f"burn-in {r['burn_in']}, method {r['method']}" + (" chosen by auto" if r.get("requested_method") == "auto"
                                                            and r["method"] != "auto" else "") + ")",
-        f"  predicted (exact)      {r['predicted_cost']:.6g}" + ("   [tr(SQ) + J~]" if r["env"] == "closed_loop" else "   [J~]"),
+        f"  predicted (exact)      {r['predicted_cost']:.6g}"
+        + ("   [tr(SQ) + J~]" if r["env"] == "closed_loop" else "   [J~]"),
     ]
     if r.get("z_score") is not None:
         lines.append(f"  (MC - exact) / stderr  {r['z_score']:+.2f}")
     if r["env"] == "closed_loop" and r["predicted_cost_untruncated"] != r["predicted_cost"]:
-        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  (the closed loop does not cap tau at N-1)"
+        lines.append(f"  untruncated holding   {r['predicted_cost_untruncated']:.6g}  "
+                     "(the closed loop does not cap tau at N-1)"
                      + (f"; (MC - it) / stderr {r['z_score_untruncated']:+.2f}"
                         if r.get("z_score_untruncated") is not None else ""))
     lines += [
