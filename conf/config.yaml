@@ -3,6 +3,7 @@ defaults:
   - system: paper
   - game: paper
   - solver: exact
+  - override hydra/job_logging: dosrl   # INFO to the run's dosrl.log, warnings to the console
   - _self_
 
 seed: 0
@@ -31,8 +32,10 @@ hydra:
         dosrl [group=option ...] [key=value ...]        (the same as: python -m dosrl ...)
         dosrl -m key=v1,v2                              a multirun sweep, one job per value
     footer: |-
-      Scoring a checkpoint by Monte Carlo: python -m dosrl.evaluate checkpoint=PATH (--help there).
-      Docs: README.md and docs/model.md.
+      Scoring a checkpoint by Monte Carlo: dosrl-evaluate checkpoint=PATH (the same as dosrl evaluate ...
+      and python -m dosrl.evaluate ...; --help there). dosrl --version: the versions of dosrl and torch.
+      A key or an option that does not exist is refused (exit 2); +key adds keys only below a null slot
+      (+post_eval.T=1000000), ++key sets a key some job of a sweep has. Docs: README.md, docs/model.md.
     template: |-
       ${hydra.help.header}
 

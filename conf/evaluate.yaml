@@ -35,9 +35,10 @@ hydra:
     header: |-
       dosrl.evaluate: score a policy pair by Monte Carlo on either environment, beside its exact prediction.
 
-        python -m dosrl.evaluate checkpoint=PATH [eval.env=closed_loop] [eval.T=1000000]
-        python -m dosrl.evaluate policy=threshold policy.controller=3 policy.attacker=5
-        python -m dosrl.evaluate policy=random eval.attacker=best_response
+        dosrl-evaluate checkpoint=PATH [eval.env=closed_loop] [eval.T=1000000]
+        dosrl-evaluate policy=threshold policy.controller=3 policy.attacker=5
+        dosrl-evaluate policy=random eval.attacker=best_response
+      (the same as dosrl evaluate ... and python -m dosrl.evaluate ...)
     template: |-
       ${hydra.help.header}
 

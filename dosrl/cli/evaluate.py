@@ -231,4 +231,8 @@ def _hydra_main(cfg: DictConfig):
 
 
 def main() -> None:
+    """``dosrl-evaluate`` (also ``python -m dosrl.evaluate`` and ``dosrl evaluate``)."""
+    from .command_line import refuse_bad_command_line
+
+    refuse_bad_command_line("evaluate")  # --version; a typo: one line, exit 2, before Hydra writes
     _hydra_main()

@@ -3,9 +3,12 @@ input with one message (exit status 2, no traceback, nothing this run made left 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
+import importlib.abc
 import json
+import logging
 import shutil
 import sys
 import warnings
@@ -22,7 +25,7 @@ from ..game import SchedulingGame
 from ..system import LinearSystem
 
 __all__ = ["CONF_DIR", "compose", "build", "plain", "run_dir", "task_overrides", "resolved_config", "config_hash",
-           "finished", "guarded", "JobFailed"]
+           "finished", "guarded", "JobFailed", "job_console"]
 
 CONF_DIR = conf_dir()
 
@@ -130,6 +133,95 @@ def _format_warning(message, category, filename, lineno, line=None):
     return f"dosrl: warning: {message}\n"
 
 
+# --------------------------------------------------------------------------------------------
+# The job's log: conf/hydra/job_logging/dosrl.yaml sends INFO and above to the run's log file
+# (dosrl.log) and only warnings to the console. What the job prints (the report) is copied
+# into that file, and the libraries that print their INFO on their own handler instead of
+# propagating it (torchrl's coloured stdout handler, tensordict's stderr one, both set up when
+# the library is imported) are routed to the job's handlers.
+
+_PRINTED = logging.getLogger("dosrl.console")
+_PRINTED.propagate = False  # only to the job's log files, never back to the console
+# logger -> the module that installs its own handler when imported
+_OWN_HANDLERS = {"torchrl": "torchrl._utils", "tensordict": "tensordict.utils"}
+
+
+def _to_job_handlers(name: str) -> None:
+    logger = logging.getLogger(name)
+    for h in list(logger.handlers):
+        logger.removeHandler(h)
+    logger.propagate = True
+
+
+class _AfterImport(importlib.abc.MetaPathFinder):
+    """Routes a library's logger to the job's handlers right after the library's own setup
+    (imports are lazy: an exact solve never loads torchrl)."""
+
+    def __init__(self, module: str, logger: str):
+        self.module, self.logger = module, logger
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != self.module:
+            return None
+        sys.meta_path.remove(self)
+        spec = next((s for f in sys.meta_path if hasattr(f, "find_spec")
+                     for s in [f.find_spec(fullname, path, target)] if s is not None), None)
+        if spec is not None and spec.loader is not None and hasattr(spec.loader, "exec_module"):
+            exec_module = spec.loader.exec_module
+
+            def exec_then_route(module):
+                exec_module(module)
+                _to_job_handlers(self.logger)
+
+            spec.loader.exec_module = exec_then_route
+        return spec
+
+
+class _Tee:
+    """The job's stdout: written through, each printed piece also logged to the job's log file."""
+
+    def __init__(self, stream):
+        self._stream, self._pending = stream, ""
+
+    def write(self, text: str) -> int:
+        n = self._stream.write(text)
+        self._pending += text
+        if self._pending.endswith("\n"):  # print() writes its text, then the newline
+            _PRINTED.info(self._pending.rstrip("\n"))
+            self._pending = ""
+        return n
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def job_console():
+    """Inside a Hydra job: what is printed goes to the console and to the job's log file
+    (``dosrl.log``); library loggers with their own console handlers log there instead."""
+    files = [h for h in logging.getLogger().handlers if isinstance(h, logging.FileHandler)]
+    if not files:  # hydra/job_logging=disabled, or not a Hydra job
+        yield
+        return
+    for name, module in _OWN_HANDLERS.items():
+        if module in sys.modules:
+            _to_job_handlers(name)
+        elif not any(isinstance(f, _AfterImport) and f.module == module for f in sys.meta_path):
+            sys.meta_path.insert(0, _AfterImport(module, name))
+    saved, _PRINTED.handlers[:] = list(_PRINTED.handlers), files
+    _PRINTED.setLevel(logging.INFO)
+    out = sys.stdout
+    sys.stdout = _Tee(out)
+    try:
+        yield
+    finally:
+        sys.stdout = out
+        _PRINTED.handlers[:] = saved
+
+
 def guarded(task):
     """Run a Hydra task; turn a :class:`ConfigError` into one message and exit status 2."""
 
@@ -137,7 +229,8 @@ def guarded(task):
     def wrapper(cfg):
         warnings.formatwarning = _format_warning
         try:
-            return task(cfg)
+            with job_console():
+                return task(cfg)
         except ConfigError as exc:
             _remove_refused_run(run_dir())
             hc = _hydra()

@@ -127,4 +127,15 @@ def _hydra_main(cfg: DictConfig):
 
 
 def main() -> None:
+    """The ``dosrl`` console script; ``dosrl evaluate ...`` is ``dosrl-evaluate ...``."""
+    import sys
+
+    if sys.argv[1:2] == ["evaluate"]:
+        from .evaluate import main as evaluate_main
+
+        del sys.argv[1]
+        return evaluate_main()
+    from .command_line import refuse_bad_command_line
+
+    refuse_bad_command_line("config")  # --version; a typo: one line, exit 2, before Hydra writes
     _hydra_main()
