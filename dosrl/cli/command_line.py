@@ -25,7 +25,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from .. import __version__
 from .hydra_config import CONF_DIR
 
-__all__ = ["version_line", "check_command_line", "refuse_bad_command_line"]
+__all__ = ["check_command_line", "refuse_bad_command_line", "version_line"]
 
 _MAX_JOBS = 64  # group combinations of a sweep checked (each one composes the config)
 # free-form slots whose keys are another config's: post_eval takes eval.* of conf/evaluate.yaml
@@ -130,7 +130,7 @@ def _check_key(text: str, kind: str, path: str, base: DictConfig, choices: dict)
     leaf = leaf.split(".", 1)[0]
     if isinstance(parent, ListConfig):
         return f"{text}: {parent_path} is a list of {len(parent)} (no item {leaf})"
-    keys = [k for k in parent.keys() if k != "hydra"]
+    keys = [k for k in parent if k != "hydra"]
     where = _where(parent_path, choices)
     others = _other_options_with(path, choices)
     hint = f"a key of {', '.join(others)}" if others else _suggest(leaf, keys)
@@ -138,9 +138,11 @@ def _check_key(text: str, kind: str, path: str, base: DictConfig, choices: dict)
 
 
 def _first_value(override) -> str:
+    from hydra.errors import HydraException
+
     try:
         return next(iter(override.sweep_string_iterator()))
-    except Exception:  # interval() and glob() sweeps: any value will do for the check
+    except HydraException:  # interval() and glob() sweeps: any value will do for the check
         return "null"
 
 
@@ -173,7 +175,7 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
             if _is_group(name) and not o.is_add():
                 try:
                     sweeps[name] = list(o.sweep_string_iterator())
-                except Exception:  # glob(): needs Hydra's config loader; every option will do for the check
+                except HydraException:  # glob() needs Hydra's config loader: every option will do here
                     sweeps[name] = _options(name)
                 bad = [v for v in sweeps[name] if v not in _options(name)]
                 if bad:
