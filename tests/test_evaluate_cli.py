@@ -37,6 +37,7 @@ def test_checkpoint_closed_loop_agrees_with_prediction(tmp_path, checkpoint):
     assert abs(out["nash_conv"]) < 1e-8
 
 
+@pytest.mark.slow
 def test_checkpoint_keeps_its_game_and_takes_overrides(tmp_path, checkpoint):
     # made at lam_a = 0.6; evaluated there by default, elsewhere when asked
     proc = run_eval(tmp_path, f"checkpoint={checkpoint}", "eval.T=100000")
@@ -48,6 +49,7 @@ def test_checkpoint_keeps_its_game_and_takes_overrides(tmp_path, checkpoint):
     assert second["nash_conv"] > 1.0  # the lam_a = 0.6 policy is exploitable at lam_a = 0.45
 
 
+@pytest.mark.slow
 def test_threshold_pair_and_best_response(tmp_path):
     proc = run_eval(tmp_path, "policy=threshold", "policy.controller=3", "policy.attacker=5", "game.lam_a=0.6", "eval.T=200000")
     assert proc.returncode == 0, proc.stderr

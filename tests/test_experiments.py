@@ -66,6 +66,7 @@ def test_lam_a_03_flagged(exact_sweep):
     assert [bool(g.bounded) for lam, g, _, _ in exact_sweep] == [bool(lam > 0.3056) for lam in LAMS]
 
 
+@pytest.mark.slow
 def test_adaptive_attacker_against_controllers(exact_sweep):
     """The comparison's attacker: Q-learning reaches (about) the best response, from below."""
     lam, g, s, _ = exact_sweep[4]  # lam_a = 0.5
@@ -85,6 +86,7 @@ def sweep(tmp_path, *extra):
     )
 
 
+@pytest.mark.slow
 def test_sweep_through_submitit_local_aggregates_and_skips(tmp_path):
     proc = sweep(tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -144,6 +146,7 @@ def test_sweep_table_never_fills_a_learned_row_from_the_exact_job():
         aggregate.sweep_table(jobs[1:2])
 
 
+@pytest.mark.slow
 def test_reproduce_refuses_to_aggregate_after_a_failed_job(tmp_path):
     import reproduce_paper
 
@@ -153,6 +156,7 @@ def test_reproduce_refuses_to_aggregate_after_a_failed_job(tmp_path):
     assert not (tmp_path / "r" / "sweep.csv").exists() and not (tmp_path / "r" / "table.md").exists()
 
 
+@pytest.mark.slow
 def test_failing_point_keeps_the_others(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "dosrl", "+experiment=paper_sweep", "game.lam_a=0.5,1.5", "solver=exact",

@@ -56,6 +56,7 @@ def test_mean_levels(paper_system):
     assert 0.0 < ps["mean_level_attacker"] < 2.0 and ps["p_transmit"] <= ps["mean_level_controller"]
 
 
+@pytest.mark.slow
 def test_nash_q_learns_a_multilevel_game(paper_system):
     g = quiet_game(paper_system, N=12, success=[[0.0, 0.0, 0.0], [0.9, 0.6, 0.35], [0.98, 0.8, 0.6]],
                    cost_controller=[0.0, 1000.0, 2500.0], cost_attacker=[0.0, 800.0, 2000.0])
@@ -68,6 +69,7 @@ def test_nash_q_learns_a_multilevel_game(paper_system):
     assert nash_conv(g, x, y)["nash_conv"] <= 0.01 * exact.value
 
 
+@pytest.mark.slow
 def test_cli_sinr_game_writes_levels_figure(tmp_path, paper_system):
     proc = run_dosrl(tmp_path, "game=sinr", "game.N=30")
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -66,6 +66,7 @@ def test_variance_formula_matches_an_enumeration_of_cycles(paper_system):
         assert var[0] == pytest.approx(second * length / cycle**2, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_unbiased_and_calibrated_on_a_heavy_tailed_game(heavy):
     """200 independent short runs: the mean agrees with the exact J~, the 95% intervals cover it
     in 90-98% of runs, and the spread is the one the exact second moments predict."""
@@ -92,6 +93,7 @@ def test_plain_estimator_fails_where_importance_sampling_does_not(heavy):
     assert auto.method == "importance" and abs(auto.avg_cost - value) < 3 * auto.stderr
 
 
+@pytest.mark.slow
 def test_closed_loop_is_unbiased_for_the_untruncated_cost(heavy):
     """The closed loop does not cap the holding time: its exact prediction is tr(SQ) plus the
     untruncated value, which importance sampling matches."""

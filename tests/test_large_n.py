@@ -118,6 +118,7 @@ def test_on_policy_level_is_the_time_average_over_a_few_return_times():
     assert level.level == pytest.approx(cost.mean(), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_nash_q_level_comes_from_the_observed_transitions_alone():
     """Nash-Q built on an environment that is nothing but a sampler of transitions: its level is
     the cycle's average cost and its horizon four cycle lengths, whatever the state count."""
@@ -133,6 +134,7 @@ def test_nash_q_level_comes_from_the_observed_transitions_alone():
         assert learner.value_estimate == pytest.approx(learner.level.level)
 
 
+@pytest.mark.slow
 def test_variance_reduced_nash_q_takes_its_epochs_and_level_from_the_observed_cycle():
     """The default Nash-Q for the average cost, on the same bare sampler: its level is the cycle's
     average cost (to rounding: the walk is deterministic), its learned return time the cycle's

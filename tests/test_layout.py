@@ -77,6 +77,7 @@ sys.meta_path.insert(0, Block())
 """
 
 
+@pytest.mark.slow
 def test_library_imports_and_runs_without_hydra_or_tensorboard():
     code = BLOCKER + f"""
 import importlib
@@ -95,6 +96,7 @@ print("ok")
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_the_readme_notebook_example_runs_without_hydra():
     text = (ROOT / "README.md").read_text()
     block = text.split("## From Python", 1)[1].split("```python", 1)[1].split("```", 1)[0]

@@ -32,6 +32,7 @@ def train(env, settings):
     return learner
 
 
+@pytest.mark.slow
 def test_short_training_reaches_the_equilibrium_of_an_easy_game(easy_game):
     learner = train(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**SMALL))
     x, y = learner.policy()
@@ -142,6 +143,7 @@ def test_rho_is_the_one_step_level_at_state_zero(easy_game):
     assert learner.rho == pytest.approx(float(matrix_game.solve(Q0.unsqueeze(0))[0][0] - Vt[0]), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_cell_regression_has_the_gradient_of_least_squares_on_every_target(easy_game):
     learner = train(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**{**SMALL, "steps": 150_000, "warmup_steps": 50_000}))
     learner.recompute_targets()
@@ -157,6 +159,7 @@ def test_cell_regression_has_the_gradient_of_least_squares_on_every_target(easy_
         assert float((gc - gt).norm()) <= 1e-3 * float(gt.norm())
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_and_resume(easy_game):
     s_full = DQNSettings(**{**SMALL, "steps": 300_000, "warmup_steps": 50_000})
     a = train(SchedulingGameEnv(easy_game, seed=1), s_full)
@@ -197,6 +200,7 @@ def test_bad_settings_are_refused(kw, field):
         DQNSettings(**kw).validate()
 
 
+@pytest.mark.slow
 def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
     proc = run_dosrl(tmp_path, "solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.steps=300000",
                      "solver.n_envs=1024", "solver.batch_size=2048", "solver.buffer_size=100000",
@@ -238,6 +242,7 @@ def test_linear_fourier_features_resolve_deep_holding_times():
     assert float(both[0, 10 + 32 + 31]) == pytest.approx(math.sin(math.pi * 32 * u), abs=1e-5)
 
 
+@pytest.mark.slow
 def test_gradient_steps_fit_given_cell_targets(easy_game):
     """The regression alone, on fixed targets: the loss falls and the decoded Q approaches them."""
     learner = MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL, fourier_linear=4))

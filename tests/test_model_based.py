@@ -136,6 +136,7 @@ def test_bad_settings_are_refused():
             ModelBasedSettings(**kw).validate()
 
 
+@pytest.mark.slow
 def test_cli_model_based_run_and_evaluation(tmp_path):
     proc = run_dosrl(tmp_path, "solver=model_based", "game.N=12", "game.lam_a=0.5", "solver.steps=200000",
                      "solver.solve_every=20000", "solver.progress=false")

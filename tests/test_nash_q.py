@@ -133,6 +133,7 @@ def test_q_learning_attacker_reaches_best_response(small_game):
     assert learned <= br + 1e-9
 
 
+@pytest.mark.slow
 def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     # the online algorithm: its updates are whole batches, so evaluations fall on multiples of eval_every
     proc = run_dosrl(tmp_path, "solver=nash_q", "solver.algorithm=online", "game.N=12", "game.lam_a=0.5",
@@ -167,6 +168,7 @@ def _summary(tmp_path, run):
 
 
 @pytest.mark.parametrize("algorithm", ["online", "variance_reduced"])
+@pytest.mark.slow
 def test_cli_resume_equals_the_uninterrupted_run(tmp_path, algorithm):
     args = [*TINY, f"solver.algorithm={algorithm}"]
     assert run_dosrl(tmp_path, *args, "solver.steps=2000000", run="full").returncode == 0
@@ -185,6 +187,7 @@ def test_cli_resume_equals_the_uninterrupted_run(tmp_path, algorithm):
         assert 500_000 <= full["history"][0]["env_steps"] < 800_000
 
 
+@pytest.mark.slow
 def test_cli_resume_refusals(tmp_path):
     from dosrl.checkpoint import CheckpointError
     from dosrl.cli.training import load_resume_state
@@ -222,6 +225,7 @@ def test_cli_resume_refusals(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_cli_time_limit_monitor_figures_and_checkpoint_value(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -288,12 +292,14 @@ def test_learner_objective_is_the_game_s(tmp_path, args, field):
     assert not any(tmp_path.iterdir())  # refused before anything is written
 
 
+@pytest.mark.slow
 def test_learner_objective_refusal_on_the_command_line(tmp_path):
     proc = run_dosrl(tmp_path, "solver=nash_q", "game.objective=finite")
     assert proc.returncode == 2 and "game.objective" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_discounted_game_learns_its_own_objective(tmp_path):
     from dosrl.cli import training
     from dosrl.cli.hydra_config import build, compose

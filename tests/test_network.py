@@ -207,6 +207,7 @@ def test_minimax_dqn_reads_per_link_features():
     assert x.shape == (64, 3) and np.allclose(x.sum(1), 1.0)
 
 
+@pytest.mark.slow
 def test_cli_writes_the_network_outputs(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "dosrl", "game=network", "game.N=20", f"hydra.run.dir={out}"],
