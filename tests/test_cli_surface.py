@@ -4,7 +4,6 @@ what to the run's ``dosrl.log``."""
 
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -13,8 +12,13 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def run(cwd, *args, module="dosrl"):
-    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, cwd=cwd, check=False,
                           timeout=300)
+
+
+def pyproject() -> dict:
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
 def options(group):
@@ -94,7 +98,7 @@ def test_version_is_dosrl_and_torch():
     import torch
 
     proc = run(ROOT, "--version")
-    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    version = pyproject()["project"]["version"]
     assert proc.returncode == 0 and proc.stderr == ""
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"dosrl {version} ") and f"torch {torch.__version__}" in lines[0]
@@ -102,7 +106,7 @@ def test_version_is_dosrl_and_torch():
 
 
 def test_the_evaluation_has_a_console_script_and_a_subcommand(tmp_path):
-    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    scripts = pyproject()["project"]["scripts"]
     assert scripts["dosrl-evaluate"] == "dosrl.cli.evaluate:main" and scripts["dosrl"] == "dosrl.cli.solve:main"
     direct = run(tmp_path, "--help", module="dosrl.evaluate")
     sub = run(tmp_path, "evaluate", "--help")
