@@ -42,6 +42,7 @@ def test_default_run_writes_summary_and_checkpoint(tmp_path):
     assert tuple(ck["controller"].shape) == (50, 2)
 
 
+@pytest.mark.slow
 def test_overrides_change_the_answer(tmp_path):
     A = [[1.1, 0.4], [0.0, 0.9]]
     proc = run_dosrl(tmp_path, "system.A=[[1.1,0.4],[0,0.9]]", "game.lam_a=0.55", "game.N=30")
@@ -57,9 +58,9 @@ def test_overrides_change_the_answer(tmp_path):
     "override, field",
     [
         ("game.lam_a=1.3", "game.lam_a"),
-        ("game.lam_a=0.97", "game.lam_a"),
-        ("game.N=1", "game.N"),
-        ("system.R=[[-1]]", "system.R"),
+        pytest.param("game.lam_a=0.97", "game.lam_a", marks=pytest.mark.slow),
+        pytest.param("game.N=1", "game.N", marks=pytest.mark.slow),
+        pytest.param("system.R=[[-1]]", "system.R", marks=pytest.mark.slow),
     ],
 )
 def test_bad_input_is_one_clear_message(tmp_path, override, field):
@@ -69,6 +70,7 @@ def test_bad_input_is_one_clear_message(tmp_path, override, field):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_condition20_warning_and_multirun(tmp_path):
     proc = run_dosrl(tmp_path, "-m", "game.lam_a=0.3,0.5")
     assert proc.returncode == 0, proc.stderr
@@ -79,6 +81,7 @@ def test_condition20_warning_and_multirun(tmp_path):
     assert s0["value"] > s1["value"]
 
 
+@pytest.mark.slow
 def test_multirun_keeps_good_points_when_one_fails(tmp_path):
     proc = run_dosrl(tmp_path, "-m", "game.lam_a=0.4,1.5,0.5")
     assert proc.returncode != 0
@@ -88,6 +91,7 @@ def test_multirun_keeps_good_points_when_one_fails(tmp_path):
     assert not (tmp_path / "multi" / "1").exists()
 
 
+@pytest.mark.slow
 def test_a_refused_run_removes_only_what_it_made(tmp_path):
     # the user's own (empty) folder above hydra.run.dir stays
     (tmp_path / "results").mkdir()

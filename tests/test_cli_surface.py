@@ -94,6 +94,7 @@ def test_plus_key_outside_a_null_slot_is_refused_in_process():
             check_command_line(bad, "config", multirun=True)
 
 
+@pytest.mark.slow
 def test_version_is_dosrl_and_torch():
     import torch
 
@@ -105,6 +106,7 @@ def test_version_is_dosrl_and_torch():
     assert "Hydra" not in lines[0]
 
 
+@pytest.mark.slow
 def test_the_evaluation_has_a_console_script_and_a_subcommand(tmp_path):
     scripts = pyproject()["project"]["scripts"]
     assert scripts["dosrl-evaluate"] == "dosrl.cli.evaluate:main" and scripts["dosrl"] == "dosrl.cli.solve:main"

@@ -120,6 +120,7 @@ def _separation_cases(paper_system, scalar_system):
 
 
 @pytest.mark.parametrize("method", ["fused", "kernel"])
+@pytest.mark.slow
 def test_separation_closed_loop_matches_tr_SQ_plus_J(paper_system, scalar_system, method):
     for k, (g, name, x, y) in enumerate(_separation_cases(paper_system, scalar_system)):
         T = 10**6 if method == "fused" else 3 * 10**5

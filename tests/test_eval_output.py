@@ -44,6 +44,7 @@ def beside(summary) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+@pytest.mark.slow
 def test_solve_report_prints_nash_conv_as_a_percentage(solved):
     _, stdout, summary = solved
     nc, pct, ref = nash_percent(stdout)
@@ -52,6 +53,7 @@ def test_solve_report_prints_nash_conv_as_a_percentage(solved):
     assert pct == pytest.approx(100 * summary["nash_conv"] / abs(summary["value"]), rel=1e-2, abs=1e-300)
 
 
+@pytest.mark.slow
 def test_eval_json_beside_the_checkpoint_with_the_verdict(solved):
     tmp, _, summary = solved
     before = beside(summary)
@@ -87,6 +89,7 @@ def test_eval_json_beside_the_checkpoint_with_the_verdict(solved):
     assert ("note: the measured s.e." in proc.stdout) == apart
 
 
+@pytest.mark.slow
 def test_eval_out_and_nash_conv_percentage(solved):
     tmp, _, summary = solved
     before = beside(summary)
@@ -109,6 +112,7 @@ def test_eval_out_and_nash_conv_percentage(solved):
     assert (tmp / "abs.json").is_file() and beside(summary) == before
 
 
+@pytest.mark.slow
 def test_bad_eval_out_is_refused(solved):
     tmp, _, summary = solved
     (tmp / "afile").write_text("x")
@@ -151,6 +155,7 @@ def test_learner_report_reads_nash_conv_against_the_exact_value():
     assert value_lines(alone, "tr(SQ)")[-1].split(None, 1)[1] == "2.5  (2.27% of this pair's J~ 110)"
 
 
+@pytest.mark.slow
 def test_closed_loop_verdict_reads_the_untruncated_prediction(solved):
     tmp, _, summary = solved
     proc = run_eval(tmp, "ev6", f"checkpoint={summary['checkpoint']}", "eval.env=closed_loop", "eval.T=20000",
@@ -182,6 +187,7 @@ def test_verdict_rules():
     assert len(verdict_lines({**imp, "predicted_stderr": 1.2})) == 2  # measured under half the predicted
 
 
+@pytest.mark.slow
 def test_unwritable_checkpoint_folder_warns_once_and_keeps_the_run_copy(solved, tmp_path, monkeypatch, capsys):
     import warnings
     from pathlib import Path

@@ -27,6 +27,7 @@ def checkpoint(tmp_path_factory):
 EVAL_KEYS = {"avg_cost", "stderr", "p_transmit", "p_attack", "predicted_cost", "nash_conv", "steps", "steps_per_s"}
 
 
+@pytest.mark.slow
 def test_checkpoint_closed_loop_agrees_with_prediction(tmp_path, checkpoint):
     proc = run_eval(tmp_path, f"checkpoint={checkpoint}", "eval.env=closed_loop", "eval.T=1000000")
     assert proc.returncode == 0, proc.stderr
@@ -86,6 +87,7 @@ def _bad_files(tmp_path, checkpoint):
     ("tampered", "another game (it differs in cost_controller)"), ("other_N", "N = 50 (this game: 40)"),
     ("nothing", "nothing to evaluate"), ("bad_env", "eval.env"), ("bad_tilt", "eval.tilt = 1.5 is outside"),
 ])
+@pytest.mark.slow
 def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
     _bad_files(tmp_path, checkpoint)
     args = {
@@ -109,6 +111,7 @@ def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
     ("foreign", "corrupt or not a dosrl checkpoint"), ("old", "format version 1"),
     ("tampered", "another game (it differs in cost_controller)"), ("multilevel", "n_controller"),
 ])
+@pytest.mark.slow
 def test_checkpoints_are_data_of_one_game(tmp_path, checkpoint, case, words):
     from dosrl.checkpoint import CheckpointError, load_checkpoint
     from dosrl.cli.evaluate import model_of_checkpoint
@@ -129,6 +132,7 @@ def test_checkpoints_are_data_of_one_game(tmp_path, checkpoint, case, words):
     assert game.success[-1, -1] == 0.6
 
 
+@pytest.mark.slow
 def test_the_method_that_ran_is_recorded(paper_system):
     import warnings
 

@@ -235,6 +235,7 @@ def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
     assert not (tmp_path / "refused").exists()
 
 
+@pytest.mark.slow
 def test_default_checkpoint_is_small_and_its_resume_warns_once(tmp_path):
     """The default checkpoint holds no replay buffer (at the default buffer_size of 4M
     transitions the buffer alone is ~270 MB); resuming from it refills the buffer, says so once

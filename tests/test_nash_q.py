@@ -39,7 +39,8 @@ def small_game(paper_system):
     return make_game(paper_system, N=12, lam_a=0.45)
 
 
-@pytest.mark.parametrize("settings", [SMALL, ONLINE], ids=["variance_reduced", "online"])
+@pytest.mark.parametrize("settings", [pytest.param(SMALL, id="variance_reduced"),
+                                      pytest.param(ONLINE, id="online", marks=pytest.mark.slow)])
 def test_converges_to_exact_equilibrium_on_small_game(small_game, settings):
     exact = solve_stationary(small_game)
     learner = train(SchedulingGameEnv(small_game, seed=1), settings)
@@ -50,6 +51,7 @@ def test_converges_to_exact_equilibrium_on_small_game(small_game, settings):
     assert learner.value_estimate == pytest.approx(exact.value, rel=0.02)
 
 
+@pytest.mark.slow
 def test_discounted_objective_learns_too(small_game):
     s = NashQSettings(**{**ONLINE.__dict__, "algorithm": "auto", "objective": "discounted", "eta": 0.99})
     g = make_game(small_game.system, N=12, lam_a=0.45, objective="discounted", eta=0.99)

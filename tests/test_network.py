@@ -174,7 +174,7 @@ def test_environment_specs_and_its_step_law():
     assert float(arrive) == pytest.approx(g.lam_a[1], abs=5e-3)
 
 
-@pytest.mark.parametrize("env", ["scheduling", "closed_loop"])
+@pytest.mark.parametrize("env", ["scheduling", pytest.param("closed_loop", marks=pytest.mark.slow)])
 def test_monte_carlo_agrees_with_separation(env):
     """Closed loop of two plants (a scalar and a 2-D one) against sum_k tr(S_k Q_k) + J~."""
     g = network(f"game.plants=[{SCALAR},{MILD2}]", "game.N=30", "game.lam_a=0.5", "game.c_s=20", "game.c_a=15")
@@ -232,6 +232,7 @@ def test_cli_writes_the_network_outputs(tmp_path):
     assert rep["K"] == 2 and rep["predicted_cost"] == pytest.approx(s["value"])
 
 
+@pytest.mark.slow
 def test_cli_refuses_an_oversized_exact_solve(tmp_path):
     out = tmp_path / "big"
     proc = subprocess.run([sys.executable, "-m", "dosrl", "system=integrator", "game=network",

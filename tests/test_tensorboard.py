@@ -19,6 +19,7 @@ GAME = ["game.N=12", "game.lam_a=0.5"]
 QUICK = ["solver=nash_q", "solver.algorithm=online", "solver.batch=20000", "solver.eps_decay_steps=1500000"]
 
 
+@pytest.mark.slow
 def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp_path):
     # eval_every (env steps) far beyond the run, and an update of 20,000 env steps takes longer than
     # eval_every_s = 1 ms: every update is followed by a point that wall time brings
