@@ -28,7 +28,7 @@ from ..evaluate import (
 from ..game import SchedulingGame
 from .common import Budget, MCResult, batch_mean, build_result
 from .fused import fused
-from .importance import choose_tilt, importance, importance_variance
+from .importance import choose_tilt, closed_loop_tilt, importance, importance_variance, tilt_bounds
 from .kernel import kernel, start_states
 
 __all__ = ["METHODS", "plant_monte_carlo"]
@@ -45,16 +45,24 @@ class _Prediction:
     rare_state_share: float  # share of J~ from holding times expected < 30 visits in the budget
     untruncated: float  # the prediction with the holding time uncapped (lqg_constant included)
     transient: bool  # the closed loop runs a transient Kalman filter (system.P0)
+    closed: bool  # the closed loop: its cost is the untruncated one, with a Gaussian part
+    untruncated_value: float  # J~ with the holding time uncapped (what the closed loop's cycles centre on)
 
     @classmethod
     def of(cls, game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, run: Budget) -> _Prediction:
         exact = evaluate_pair(game, controller, attacker, eta=1.0)
         closed = run.env == "closed_loop"
         lqg = game.system.lqg_constant if closed else 0.0
+        j_untruncated = untruncated_value(game, controller, attacker, ev=exact)
         return cls(exact=exact, lqg_constant=lqg,
                    rare_state_share=rare_state_share(game, controller, attacker, run.measured, ev=exact),
-                   untruncated=untruncated_value(game, controller, attacker, ev=exact) + lqg,
-                   transient=closed and game.system.P0 is not None)
+                   untruncated=j_untruncated + lqg, transient=closed and game.system.P0 is not None,
+                   closed=closed, untruncated_value=j_untruncated)
+
+    @property
+    def center(self) -> float:
+        """The ``J~`` the estimator's cost centres on: the untruncated one on the closed loop."""
+        return self.untruncated_value if self.closed else self.exact.value
 
     @property
     def regenerative(self) -> bool:
@@ -82,7 +90,7 @@ def plant_monte_carlo(game: SchedulingGame, controller: np.ndarray, attacker: np
     chosen, tilt = _choose_method(game, controller, attacker, pred, method, tilt)
     if chosen == "importance":
         res = importance(game, controller, attacker, run, pred.exact.value, pred.lqg_constant, tilt,
-                         **pred.diagnostics())
+                         untruncated=pred.untruncated_value, **pred.diagnostics())
     else:
         res = _plain(game, controller, attacker, run, pred, chosen, start)
     res.requested_method = method
@@ -92,16 +100,24 @@ def plant_monte_carlo(game: SchedulingGame, controller: np.ndarray, attacker: np
 def _choose_method(game, controller, attacker, pred: _Prediction, method: str, tilt: float | None):
     """The method to run and its tilt (None but for importance sampling), refusing a method that
     cannot run on this pair."""
+    closed = pred.closed
+    if closed and tilt is not None and method in ("auto", "importance"):
+        closed_loop_tilt(game, controller, attacker, tilt)  # refuses a tilt of infinite variance
     if method == "auto":
         # importance sampling where the plain estimator is unreliable: its rare-state share is
         # over 1%, or (exact second moments, tilt 1 being the plain estimator) it would need ten
-        # times the steps for the standard error of the best tilt
+        # times the steps for the standard error of the best tilt; on the closed loop, of its
+        # untruncated cost (where no tilt has a finite variance, the plain estimator runs)
         method = "fused"
-        if pred.regenerative and not pred.transient:
-            tilt = choose_tilt(game, controller, attacker, pred.exact.value) if tilt is None else tilt
-            var, _ = importance_variance(game, controller, attacker, pred.exact.value, [1.0, tilt])
-            if pred.rare_state_share > 0.01 or var[0] > 10.0 * var[1]:
-                method = "importance"
+        if pred.regenerative and not pred.transient and not (closed and tilt_bounds(game, controller, attacker)[0] <= 0):
+            try:
+                tilt = choose_tilt(game, controller, attacker, pred.center, untruncated=closed) if tilt is None else tilt
+            except ConfigError:  # the closed loop's variance is not finite (computable) at any tilt
+                tilt = None
+            if tilt is not None:
+                var, _ = importance_variance(game, controller, attacker, pred.center, [1.0, tilt], untruncated=closed)
+                if pred.rare_state_share > 0.01 or var[0] > 10.0 * var[1]:
+                    method = "importance"
         if method != "importance":
             tilt = None
     if method == "importance":
