@@ -24,10 +24,11 @@ PLANT_PINS = {
     ("scheduling", "importance"): (567.2527132680342, 0.7252441450349897, 0.26011287172356606, 0.001205667839855306),
     ("closed_loop", "kernel"): (573.1983532442174, 1.6994758962295535, 0.2601, 0.00115),
     ("closed_loop", "fused"): (568.8110611963193, 1.6693259846869097, 0.25925, 0.00085),
-    ("closed_loop", "importance"): (570.5482919930957, 1.3532711630605452, 0.2596811810400033, 0.0011636427158786661),
+    # the closed loop's tilt now follows its untruncated cost with the Gaussian part (docs/evaluation.md)
+    ("closed_loop", "importance"): (570.869913634888, 1.4174850751777286, 0.25986732032132726, 0.0012026049955417113),
 }
 # ... and importance sampling's tilt and complete cycles
-IMPORTANCE_PINS = {"scheduling": (0.6960000000000001, 4393), "closed_loop": (0.6960000000000001, 4299)}
+IMPORTANCE_PINS = {"scheduling": (0.6960000000000001, 4393), "closed_loop": (0.6738876606680722, 4214)}
 # the network game below (T = 20,000 over 400 environments, seed 11, burn_in 30), as above
 NETWORK_PINS = {
     "scheduling": (15.941872913859841, 0.03535631117011926, [0.2136, 0.21435], [0.01525, 0.018]),
