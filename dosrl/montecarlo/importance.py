@@ -25,7 +25,8 @@ from ..game import SchedulingGame
 from .common import Budget, MCResult, build_result
 from .fused import Outcomes, joint_law, linear_closed_loop
 
-__all__ = ["choose_tilt", "closed_loop_tilt", "cycle_noise_variance", "importance", "importance_variance", "tilt_bounds"]
+__all__ = ["choose_tilt", "closed_loop_tilt", "cycle_noise_variance", "importance", "importance_variance",
+           "tilt_bounds"]
 
 _PACK = 2.0**26  # transmissions + _PACK * attacks of a cycle, exact in float64 for cycles < 2^26 steps
 
@@ -269,7 +270,8 @@ def closed_loop_tilt(game: SchedulingGame, controller: np.ndarray, attacker: np.
     error computed from the run is itself unreliable)."""
     t_var, t_heavy = tilt_bounds(game, controller, attacker)
     if tilt >= t_var:
-        allowed = f"0 < eval.tilt < {t_var:.4g}" if t_var > 0 else "none (the untruncated cost diverges, condition (20))"
+        allowed = (f"0 < eval.tilt < {t_var:.4g}" if t_var > 0
+                   else "none (the untruncated cost diverges, condition (20))")
         raise ConfigError(f"eval.tilt = {tilt:.4g} gives the closed loop's importance-sampling estimator an infinite "
                           f"variance on this pair (its untruncated cycle cost's weighted second moment diverges); "
                           f"allowed: {allowed}")

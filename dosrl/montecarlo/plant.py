@@ -109,10 +109,11 @@ def _choose_method(game, controller, attacker, pred: _Prediction, method: str, t
         # times the steps for the standard error of the best tilt; on the closed loop, of its
         # untruncated cost (where no tilt has a finite variance, the plain estimator runs)
         method = "fused"
-        if pred.regenerative and not pred.transient and not (closed and tilt_bounds(game, controller, attacker)[0] <= 0):
+        if pred.regenerative and not pred.transient:
             try:
-                tilt = choose_tilt(game, controller, attacker, pred.center, untruncated=closed) if tilt is None else tilt
-            except ConfigError:  # the closed loop's variance is not finite (computable) at any tilt
+                if tilt is None:
+                    tilt = choose_tilt(game, controller, attacker, pred.center, untruncated=closed)
+            except ConfigError:  # the closed loop's variance is infinite (or not computable) at every tilt
                 tilt = None
             if tilt is not None:
                 var, _ = importance_variance(game, controller, attacker, pred.center, [1.0, tilt], untruncated=closed)
@@ -148,6 +149,13 @@ def _plain(game, controller, attacker, run: Budget, pred: _Prediction, method: s
     seconds = time.perf_counter() - t0
     avg, stderr = batch_mean(total, run)
     rare = pred.rare_state_share
+    # the closed loop's plain estimator has a finite variance iff tilt 1 does (its untruncated cycle
+    # cost's second moment, docs/evaluation.md); the scheduling game's cost is bounded
+    heavy = pred.closed and pred.regenerative and tilt_bounds(game, controller, attacker)[0] < 1.0
+    if heavy:
+        warnings.warn("the closed loop's untruncated cost has an infinite variance under the plain estimator on "
+                      "this pair ((1 - lam_a) rho(A)^4 >= 1 at the last state): its standard error cannot be "
+                      "trusted; use eval.method=importance", stacklevel=4)
     if rare > 0.01:
         warnings.warn(
             f"{100 * rare:.1f}% of the exact value comes from holding times expected to be visited fewer than "
@@ -157,5 +165,6 @@ def _plain(game, controller, attacker, run: Budget, pred: _Prediction, method: s
         )
     return build_result(run, avg_cost=avg, stderr=stderr, rates=rates, exact_value=pred.exact.value,
                         lqg_constant=pred.lqg_constant, N=game.N, steps=run.measured,
-                        simulated_steps=run.simulated, seconds=seconds, method=method, reliable=bool(rare <= 0.01),
+                        simulated_steps=run.simulated, seconds=seconds, method=method,
+                        reliable=bool(rare <= 0.01 and not heavy),
                         **pred.diagnostics())
