@@ -25,7 +25,7 @@ PLANT_PINS = {
     ("closed_loop", "kernel"): (573.1983532442174, 1.6994758962295535, 0.2601, 0.00115),
     ("closed_loop", "fused"): (568.8110611963193, 1.6693259846869097, 0.25925, 0.00085),
     # the closed loop's tilt now follows its untruncated cost with the Gaussian part (docs/evaluation.md)
-    ("closed_loop", "importance"): (570.869913634888, 1.4174850751777286, 0.25986732032132726, 0.0012026049955417113),
+    ("closed_loop", "importance"): (570.869913634888, 1.417485075177728, 0.25986732032132726, 0.0012026049955417113),
 }
 # ... and importance sampling's tilt and complete cycles
 IMPORTANCE_PINS = {"scheduling": (0.6960000000000001, 4393), "closed_loop": (0.6738876606680722, 4214)}

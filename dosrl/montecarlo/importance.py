@@ -23,7 +23,7 @@ from ..errors import ConfigError
 from ..evaluate import untruncated_value
 from ..game import SchedulingGame
 from .common import Budget, MCResult, build_result
-from .fused import Outcomes, joint_law, linear_closed_loop
+from .fused import Outcomes, joint_law
 
 __all__ = ["choose_tilt", "closed_loop_tilt", "cycle_noise_variance", "importance", "importance_variance",
            "tilt_bounds"]
@@ -330,32 +330,42 @@ class _SeparatedLoop:
 
     That form differs from ``x'Wx + u'Uu`` by ``x'Sx - x+'Sx+`` and a martingale increment,
     both of zero mean, and depends on the past only through the sensor's filter error, which the
-    channel does not touch: so each cycle regenerates the cost the weights reweight, while the
-    plant and its noise are simulated as usual. ``measuring`` marks the environments whose
-    cycles count (from their first arrival after the burn-in).
+    channel does not touch: so each cycle regenerates the cost the weights reweight. The loop is
+    simulated in error coordinates, the filter error ``eps = x - xs`` and the controller's error
+    ``e = x - xhat`` (``eps+ = (I - KC)(A eps + w) - K v``; ``e+ = A e + w``, ``e = eps`` on
+    arrival): the same law as the plant, filter and controller, without forming ``x - xhat``
+    from two states that a deep outage has grown large (which loses the error's digits).
+    ``measuring`` marks the environments whose cycles count (from their first arrival after the
+    burn-in).
     """
 
     def __init__(self, game: SchedulingGame, run: Budget):
         f64 = {"dtype": torch.float64, "device": run.dev}
         sys_ = game.system
-        self.n, self.p = sys_.n_x, sys_.C.shape[0]
-        self.Gt, self.Ht, _ = linear_closed_loop(game, run.dev)
+        A, K, C = sys_.A, sys_.kalman_gain, sys_.C
+        self.n, self.p = n, p = sys_.n_x, C.shape[0]
+        LQt, LRt = np.linalg.cholesky(sys_.Q).T, np.linalg.cholesky(sys_.R).T
+        IKC = np.eye(n) - K @ C
+        Gt = np.block([[(IKC @ A).T, np.zeros((n, n))], [np.zeros((n, n)), A.T]])
+        Ht = np.block([[LQt @ IKC.T, LQt], [-LRt @ K.T, np.zeros((p, n))]])
+        self.Gt, self.Ht = (torch.as_tensor(np.ascontiguousarray(a), **f64) for a in (Gt, Ht))
         self.M = torch.as_tensor(sys_.M, **f64)
         self.S = torch.as_tensor(sys_.S, **f64)
-        self.LQt = torch.as_tensor(np.linalg.cholesky(sys_.Q).T, **f64)
+        self.LQt = torch.as_tensor(LQt, **f64)
         x, xs, xbar = ClosedLoopKernel(game, run.dev).initial_state((run.batch,), run.gen)
-        self.Z = torch.cat([x, xs, xbar], dim=1)
+        self.Z = torch.cat([x - xs, x - xbar], dim=1)
         self.measuring = torch.zeros(run.batch, dtype=torch.bool, device=run.dev)
 
     def step(self, arrival: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """Apply the arrivals (0/1) and one step of the loop; the step's plant cost."""
         n, Z = self.n, self.Z
-        Z[:, 2 * n:].addcmul_(arrival.to(torch.float64).unsqueeze(1), Z[:, n:2 * n] - Z[:, 2 * n:])
+        Z[:, n:].addcmul_(arrival.to(torch.float64).unsqueeze(1), Z[:, :n] - Z[:, n:])
         noise = torch.randn(Z.shape[0], n + self.p, generator=gen, dtype=torch.float64, device=Z.device)
-        e = Z[:, :n] - Z[:, 2 * n:]
+        e = Z[:, n:]
         w = noise[:, :n] @ self.LQt
+        cost = ((e @ self.M) * e).sum(1) + ((w @ self.S) * w).sum(1)
         self.Z = torch.addmm(noise @ self.Ht, Z, self.Gt)
-        return ((e @ self.M) * e).sum(1) + ((w @ self.S) * w).sum(1)
+        return cost
 
     def keep(self, keep: torch.Tensor) -> None:
         self.Z, self.measuring = self.Z[keep], self.measuring[keep]
