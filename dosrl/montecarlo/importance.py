@@ -58,8 +58,10 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
     ``untruncated``: the closed loop's estimator, whose holding time is not capped (``value``
     is then the untruncated ``J~``, :func:`dosrl.evaluate.untruncated_value`). The chain is
     extended past ``N - 1`` with the last state's play and the uncapped cost ``tr(M f^tau(Pbar))``
-    until the neglected tail is below about ``1e-9`` of the second moment (a tilt whose tail
-    cannot be summed so within float64 counts as infinite), and the Gaussian part of the cost,
+    until the cost grows geometrically (by ``rho(A)^2``, :func:`_tail_table`), where the tail is
+    summed in closed form; failing that, until the neglected tail is below about ``1e-9`` of the
+    second moment (a tilt whose tail cannot be summed so within float64 counts as infinite).
+    The Gaussian part of the cost,
     :func:`cycle_noise_variance`, is added: ``E~[w^2 D^2] = E~[w^2 D_c^2] + E~[w^2 V_L]``, the
     cross term vanishing because the plant's noise has zero mean given the channel's path.
     Finite exactly where :func:`tilt_bounds`' first bound exceeds the tilt (docs/evaluation.md).
