@@ -128,3 +128,20 @@ def test_heavy_tailed_estimate_meets_the_untruncated_cost(paper_system):
     target = r.predicted_cost_untruncated
     assert abs(r.avg_cost - target) < 3 * r.stderr
     assert 0.7 < r.stderr / r.predicted_stderr < 1.4
+
+
+def test_geometric_closure_matches_a_deep_extension(paper_system, monkeypatch):
+    """The tail past the depth where the cost grows by rho^2 a step, summed in closed form,
+    against the chain extended until the neglected tail is below 1e-9 (no closure)."""
+    import dosrl.montecarlo.importance as imp
+
+    game = make_game(paper_system, N=30, lam_a=0.35)
+    sol = solve_stationary(game)
+    x, y = sol.controller, sol.attacker
+    u = untruncated_value(game, x, y)
+    tilts = [0.1, 0.2, 0.25]  # light enough for the deep extension to fit in float64
+    closed, _ = importance_variance(game, x, y, u, tilts, untruncated=True)
+    table = imp._tail_table
+    monkeypatch.setattr(imp, "_tail_table", lambda s, N, g, scale: table(s, N, g, np.inf))  # never closes
+    deep = np.array([importance_variance(game, x, y, u, [t], untruncated=True)[0][0] for t in tilts])
+    assert np.all(np.isfinite(closed)) and closed == pytest.approx(deep, rel=1e-8)
