@@ -141,7 +141,30 @@ def test_geometric_closure_matches_a_deep_extension(paper_system, monkeypatch):
     u = untruncated_value(game, x, y)
     tilts = [0.1, 0.2, 0.25]  # light enough for the deep extension to fit in float64
     closed, _ = importance_variance(game, x, y, u, tilts, untruncated=True)
-    table = imp._tail_table
-    monkeypatch.setattr(imp, "_tail_table", lambda s, N, g, scale: table(s, N, g, np.inf))  # never closes
+    table = imp.cost_tail
+    monkeypatch.setattr(imp, "cost_tail", lambda s, N, g, scale: table(s, N, g, np.inf))  # never closes
     deep = np.array([importance_variance(game, x, y, u, [t], untruncated=True)[0][0] for t in tilts])
     assert np.all(np.isfinite(closed)) and closed == pytest.approx(deep, rel=1e-8)
+
+
+def test_untruncated_value_closes_its_tail_where_the_table_overflows(paper_system, monkeypatch):
+    """lam_a = 0.31 (condition (20): > 0.3056): the tail needs more terms than float64 holds, so
+    it is summed in closed form; where both fit (lam_a = 0.33) the two sums agree."""
+    import dosrl.system as system_module
+    from dosrl.errors import ConfigError
+
+    near = make_game(paper_system, N=50, lam_a=0.31)
+    sol = solve_stationary(near)
+    assert np.isfinite(untruncated_value(near, sol.controller, sol.attacker))
+    game = make_game(paper_system, N=50, lam_a=0.33)
+    sol = solve_stationary(game)
+    summed = untruncated_value(game, sol.controller, sol.attacker)
+    table = system_module.cost_table
+
+    def short(system, N, *args, **kwargs):  # as if the table overflowed past N = 60
+        if N > 60:
+            raise ConfigError("overflow")
+        return table(system, N, *args, **kwargs)
+
+    monkeypatch.setattr(system_module, "cost_table", short)
+    assert untruncated_value(game, sol.controller, sol.attacker) == pytest.approx(summed, rel=1e-9)

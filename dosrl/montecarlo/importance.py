@@ -21,6 +21,7 @@ import torch
 from ..envs import ClosedLoopKernel
 from ..errors import ConfigError
 from ..evaluate import untruncated_value
+from ..evaluate.tails import cost_tail
 from ..game import SchedulingGame
 from .common import Budget, MCResult, build_result
 from .fused import Outcomes, joint_law
@@ -32,7 +33,6 @@ _PACK = 2.0**26  # transmissions + _PACK * attacks of a cycle, exact in float64 
 
 
 _TAIL_TOL = 1e-9  # the neglected tail of the untruncated second moment, relative (about)
-_COST_CAP = 1e120  # deepest cost of the extended table: its squares stay far inside float64
 
 
 def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, value: float,
@@ -58,7 +58,7 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
     ``untruncated``: the closed loop's estimator, whose holding time is not capped (``value``
     is then the untruncated ``J~``, :func:`dosrl.evaluate.untruncated_value`). The chain is
     extended past ``N - 1`` with the last state's play and the uncapped cost ``tr(M f^tau(Pbar))``
-    until the cost grows geometrically (by ``rho(A)^2``, :func:`_tail_table`), where the tail is
+    until the cost grows geometrically (by ``rho(A)^2``, :func:`dosrl.evaluate.tails.cost_tail`), where the tail is
     summed in closed form; failing that, until the neglected tail is below about ``1e-9`` of the
     second moment (a tilt whose tail cannot be summed so within float64 counts as infinite).
     The Gaussian part of the cost,
@@ -76,7 +76,7 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
     ratio = _tail_factor(joint[-1], game.success, tilts, 2) * g**2
     finite = ratio < 1.0
     scale = abs(value) + float(np.abs(game.action_cost).max()) + float(game.state_cost[0])
-    c, closes = _tail_table(game.system, game.N, g, scale)
+    c, closes = cost_tail(game.system, game.N, g, scale)
     if c.size < game.N + 2:  # the game's own table is already past the cap
         return np.full(tilts.size, np.inf), np.full(tilts.size, np.inf)
     if not closes:  # no geometric closure: deep enough that ratio^extra / (1 - ratio) < tol, if it fits
@@ -154,24 +154,6 @@ def _tail_factor(last: np.ndarray, p: np.ndarray, tilts: np.ndarray, k: int) -> 
     with np.errstate(divide="ignore", invalid="ignore"):
         g = np.where(q < 1, (1.0 - p) ** k / (1.0 - q) ** (k - 1), np.where(p < 1, np.inf, 0.0))
     return (last[None] * g).sum((1, 2))
-
-
-def _tail_table(system, N: int, growth: float, scale: float) -> tuple[np.ndarray, bool]:
-    """``tr(M f^tau(Pbar))`` for ``tau = 0..D + 1`` and whether the tail past ``D`` closes
-    geometrically: ``D >= N`` is the first depth where the cost's ratio has converged to
-    ``growth`` (to 1e-9) and, unless it is 1, dwarfs ``scale`` (the value and action costs) by
-    1e9, so the second moments grow by exactly ``growth`` and ``growth^2`` a step from there.
-    Without one (a Jordan block, a rotation, the table passing ``_COST_CAP`` or 20000 steps
-    first): the whole capped table and False."""
-    X, A, Q, M = system.Pbar, system.A, system.Q, system.M
-    out = [float(np.trace(M @ X))]
-    while len(out) < N + 20000 and out[-1] <= _COST_CAP:
-        X = A @ X @ A.T + Q
-        out.append(float(np.trace(M @ X)))
-        D = len(out) - 2
-        if D >= N and abs(out[D] / out[D - 1] - growth) <= 1e-9 * growth and (growth == 1.0 or out[D] >= 1e9 * scale):
-            return np.array(out), True
-    return np.array(out), False
 
 
 def cycle_noise_variance(system, depth: int) -> np.ndarray:
