@@ -32,6 +32,7 @@ from .evaluate import best_response, evaluate_pair, nash_conv, policy_summary
 from .game import SchedulingGame, make_game
 from .game_protocol import BestResponse, Game, NashConv, PairEvaluation
 from .network import NetworkGame, make_network_game
+from .network_quotient import QuotientNetworkGame, policy_at, quotient
 from .solvers.exact import Solution, solve
 from .system import LinearSystem, make_system
 
@@ -44,6 +45,7 @@ __all__ = [
     "NashConv",
     "NetworkGame",
     "PairEvaluation",
+    "QuotientNetworkGame",
     "SchedulingGame",
     "Solution",
     "best_response",
@@ -55,7 +57,9 @@ __all__ = [
     "make_system",
     "monte_carlo",
     "nash_conv",
+    "policy_at",
     "policy_summary",
+    "quotient",
     "solve",
 ]
 

@@ -58,6 +58,10 @@ __all__ = [
 ]
 
 OBJECTIVES = ("average", "discounted")
+# game.symmetry: auto groups identical links and works on sorted holding times within each group
+# (dosrl.network_quotient, docs/networks.md "The symmetric quotient"); on requires every link to
+# be identical; off is the product space
+SYMMETRY = ("auto", "on", "off")
 # The exact solve stores every cell's successors: S m n rows of at most R entries. Past these
 # sizes (a few GB) it is refused; learners (solver=minimax_dqn) take over.
 MAX_EXACT_STATES = 200_000
@@ -94,6 +98,7 @@ class NetworkGame(PairAnalysis):
     objective: str = "average"
     eta: float = 1.0 - 1e-8
     plants: tuple[LinearSystem, ...] = field(default=(), compare=False)
+    symmetry: str = field(default="off", compare=False)  # how the exact analysis may reduce it (SYMMETRY)
     _cache: dict = field(default_factory=dict, compare=False)
 
     # -- sizes and actions -------------------------------------------------------------------
@@ -220,6 +225,17 @@ class NetworkGame(PairAnalysis):
                 f"({cells:,} stage-game cells): too large for the exact solver (at most {MAX_EXACT_STATES:,} "
                 f"states and {MAX_EXACT_CELLS:,} cells); use solver=minimax_dqn")
 
+    def link_groups(self) -> tuple[tuple[int, ...], ...]:
+        """The links in groups of identical links (same ``lam``, ``lam_a``, ``c_s``, ``c_a`` and
+        state-cost table), each in link order, the groups ordered by their first link."""
+        groups: dict[tuple, list[int]] = {}
+        for k in range(self.K):
+            groups.setdefault(self._link_key(k), []).append(k)
+        return tuple(tuple(g) for g in groups.values())
+
+    def _link_key(self, k: int) -> tuple:
+        return (self.lam[k], self.lam_a[k], self.c_s[k], self.c_a[k], self.state_costs[k].tobytes())
+
     # -- exact analysis of stationary pairs, in the factored form ----------------------------
     def _sparse(self, probs: np.ndarray, rows_per_state: int = 1) -> sp.csr_array:
         """Rows ``(s, a)`` (``a < rows_per_state``) over the arrival sets, ``probs [S, a, R]``."""
@@ -300,6 +316,8 @@ class NetworkGame(PairAnalysis):
             "c_a": self.c_a.tolist(),
             "lqg_constants": lqg,
             "lqg_constant": float(sum(lqg)),
+            "symmetry": self.symmetry,
+            "n_quotient_states": self.n_states,  # the product space itself unless reduced
         }
 
     # -- identity ----------------------------------------------------------------------------
@@ -333,8 +351,10 @@ def _per_link(name: str, value, K: int, low: float, high: float, **kw) -> np.nda
 
 def make_network_game(plants, *, N: int, lam=0.95, lam_a=0.4, c_s=2000.0, c_a=2000.0, max_tx: int = 1,
                       max_jam: int = 1, objective: str = "average", eta: float = 1.0 - 1e-8,
-                      warn: bool = True) -> NetworkGame:
-    """Validate and build a network game of the systems ``plants`` (a list of :class:`LinearSystem`)."""
+                      symmetry: str = "auto", warn: bool = True) -> NetworkGame:
+    """Validate and build a network game of the systems ``plants`` (a list of :class:`LinearSystem`).
+    ``symmetry`` (:data:`SYMMETRY`) says whether the exact analysis may work on the quotient by
+    identical links (:func:`dosrl.network_quotient.quotient`); ``on`` refuses links that differ."""
     plants = tuple(plants)
     K = len(plants)
     if K < 1:
@@ -364,8 +384,26 @@ def make_network_game(plants, *, N: int, lam=0.95, lam_a=0.4, c_s=2000.0, c_a=20
                     f"condition (20) fails for plant {k}: game.lam_a[{k}] = {lam_a[k]:g} <= 1 - 1/rho(A_{k})^2 = "
                     f"{threshold:.4g}, so a jammer on link {k} alone makes its cost unbounded; the truncated "
                     f"value depends strongly on game.N = {N}", stacklevel=2)
-    return NetworkGame(K=K, N=N, lam=lam, lam_a=lam_a, c_s=c_s, c_a=c_a, max_tx=max_tx, max_jam=max_jam,
-                       state_costs=costs, objective=objective, eta=eta, plants=plants)
+    checks.choice("game.symmetry", symmetry, SYMMETRY)
+    game = NetworkGame(K=K, N=N, lam=lam, lam_a=lam_a, c_s=c_s, c_a=c_a, max_tx=max_tx, max_jam=max_jam,
+                       state_costs=costs, objective=objective, eta=eta, plants=plants, symmetry=symmetry)
+    if symmetry == "on":
+        _check_identical(game)
+    return game
+
+
+def _check_identical(game: NetworkGame) -> None:
+    """``game.symmetry = on``: refuse, naming the first differing key and link, links that differ."""
+    names = ("lam", "lam_a", "c_s", "c_a")
+    for k in range(1, game.K):
+        for name in names:
+            a, b = getattr(game, name)[0], getattr(game, name)[k]
+            if a != b:
+                raise ConfigError(f"game.symmetry = on needs identical links: link {k} differs from link 0 in "
+                                  f"game.{name} ({b:g} vs {a:g}); use symmetry=auto or off")
+        if not np.array_equal(game.state_costs[0], game.state_costs[k]):
+            raise ConfigError(f"game.symmetry = on needs identical links: link {k} differs from link 0 in "
+                              "game.plants (its state-cost table); use symmetry=auto or off")
 
 
 def is_network_config(game_cfg) -> bool:

@@ -13,3 +13,7 @@ max_tx: 1          # channel capacity: at most this many sensors transmit per st
 max_jam: 1         # the jammer attacks at most this many links per step (1..K)
 objective: average # average (J~) | discounted (eta)
 eta: 0.99999999
+# auto: the exact solver works on sorted holding times within each group of identical links (same
+# plant, lam, lam_a, c_s, c_a), exact for the symmetric equilibrium; on: the same, refusing links
+# that differ; off: the product space. docs/networks.md, "The symmetric quotient".
+symmetry: auto

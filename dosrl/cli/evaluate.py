@@ -22,6 +22,7 @@ from ..config import MODEL_GROUPS, model_from_config
 from ..envs import SchedulingGameEnv
 from ..errors import ConfigError
 from ..evaluate import best_response, nash_conv
+from ..network_quotient import game_for_signature
 from ..policies import random_policy, threshold_policy
 from ..solvers.nash_q import NashQSettings, QLearningAttacker
 from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
@@ -59,6 +60,7 @@ def model_of_checkpoint(data: dict, cfg: DictConfig, path: str):
             top = sub.split(".", 1)[0]
             model[group][top] = here[group].get(top)
     system, game = model_from_config(model)
+    game = game_for_signature(game, data.get("signature") or {})  # a symmetric solve's representatives
     if overrides:
         check_signature(data, game, f"checkpoint {path}")
     else:

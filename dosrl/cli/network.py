@@ -1,7 +1,9 @@
 """``python -m dosrl game=network``: what a network of plants writes and prints.
 
 Besides ``summary.json`` and the checkpoint, a network run writes ``policy.npz`` (the pair over
-the product state space, shaped ``[N]*K + [actions]``, with the action bitmasks) and, for two
+the product state space, shaped ``[N]*K + [actions]``, with the action bitmasks; past
+:data:`~dosrl.network_quotient.MAX_EXPAND_CELLS` product cells a symmetric solve's pair per
+representative, with ``representatives``, ``link_groups`` and ``mapping``) and, for two
 plants, ``network.png`` (which sensor is polled and which link is jammed over the
 ``(tau_1, tau_2)`` grid). The solve and the summary are those of every game
 (:mod:`dosrl.cli.solve`, :func:`dosrl.cli.report.make_summary`); :mod:`dosrl.cli.kinds` calls
@@ -16,23 +18,40 @@ import numpy as np
 
 from ..checkpoint import atomic_write_npz
 from ..network import NetworkGame
+from ..network_quotient import QuotientNetworkGame
 from .report import time_line
 
 __all__ = ["write_network_files", "format_network_report", "format_network_eval", "POLICY_FILE"]
 
 POLICY_FILE = "policy.npz"
+# what policy.npz says of its rows when they are representatives (dosrl.policy_at reads them)
+QUOTIENT_MAPPING = ("row q is the representative representatives[q]: a holding-time vector sorted non-decreasingly "
+                    "along the links of each group (link_groups[k]: link k's group); at a holding-time vector tau the "
+                    "policy is that of sort(tau), each position of the sorted vector carried to the link that holds "
+                    "that holding time (ties: averaged over the links of equal holding time)")
 
 
 def write_network_files(out: Path, solver: str, game: NetworkGame, x: np.ndarray, y: np.ndarray, summary: dict) -> None:
     """``policy.npz`` (``summary["policy_file"]``) and, for K = 2, ``network.png`` (``summary["network_figure"]``)."""
     policy_file = Path(out) / POLICY_FILE
+    stationary = summary["_stationary"]
+    if isinstance(game, QuotientNetworkGame) and not game.fits_product():
+        # past the product space's size: the policies per representative (docs/networks.md)
+        atomic_write_npz(policy_file, representatives=game.taus(), controller=x, attacker=y,
+                         controller_actions=game.controller_actions, attacker_actions=game.attacker_actions,
+                         link_groups=np.array([next(i for i, g in enumerate(game.groups) if k in g)
+                                               for k in range(game.K)]), mapping=np.array(QUOTIENT_MAPPING))
+        summary["policy_file"] = str(policy_file)
+        return
+    if isinstance(game, QuotientNetworkGame):  # the same keys as a product-space solve
+        x, y, stationary = game.expand(x, "controller"), game.expand(y, "attacker"), game.expand_law(stationary)
     atomic_write_npz(policy_file, controller=x.reshape(*game.state_shape, -1), attacker=y.reshape(*game.state_shape, -1),
                      controller_actions=game.controller_actions, attacker_actions=game.attacker_actions)
     summary["policy_file"] = str(policy_file)
     if game.K == 2:
         from .figures import network_figure, save_figure
 
-        fig = network_figure(x, y, game.transmits(), game.jams(), game.N, summary["_stationary"],
+        fig = network_figure(x, y, game.transmits(), game.jams(), game.N, stationary,
                              f"{solver}: network of 2 plants, N = {game.N}")
         summary["network_figure"] = str(save_figure(fig, Path(out) / "network.png"))
 

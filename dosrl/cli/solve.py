@@ -16,6 +16,7 @@ from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game_protocol import Game
+from ..network_quotient import quotient
 from ..solvers.exact import Solution, solve, solve_finite
 from .hydra_config import (
     CONF_DIR,
@@ -55,6 +56,8 @@ def solve_command(cfg: DictConfig) -> dict:
     solver = str(cfg.solver.name)
     checks.choice("solver.name", solver, SOLVERS)
     _, game = build(cfg)
+    if solver == "exact":  # game.symmetry: identical links solved on sorted holding times
+        game = quotient(game)
     kind = kind_of(game)
     out = run_dir()
     fingerprint = config_hash(cfg)

@@ -35,6 +35,7 @@ from .. import matrix_game, stochastic_game
 from ..evaluate import chain_values, mdp_policy_iteration, objective_eta
 from ..game import SchedulingGame
 from ..network import NetworkGame
+from ..network_quotient import QuotientNetworkGame, quotient
 from ..stochastic_game import TabularGame, strategy_iteration
 from ..system import finite_horizon_riccati
 
@@ -156,10 +157,25 @@ def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) ->
     """Stationary equilibrium of a network game on its product state space: strategy iteration
     with sparse policy evaluation (the renewal trick of the single chain does not apply).
     Refuses, with one line, a game too large to store (:meth:`NetworkGame.check_exact_size`).
-    Policies are ``[N^K, k]`` over the row-major states."""
-    game.check_exact_size()
+    Policies are ``[N^K, k]`` over the row-major states.
+
+    A game whose ``symmetry`` allows it and that has identical links is solved on its symmetric
+    quotient (:mod:`dosrl.network_quotient`: its size refusal counts sorted states), whose
+    equilibrium is one of the product game's; a :class:`QuotientNetworkGame` gets policies over its
+    representatives, a product game those policies expanded to its states (refused, with its size,
+    where they would not fit)."""
     t0 = time.perf_counter()
-    sol = solve_tabular(game.tabular(), tol=tol, max_iter=max_iter)
+    reduced = quotient(game)
+    reduced.check_exact_size()
+    sol = solve_tabular(reduced.tabular(), tol=tol, max_iter=max_iter)
+    if isinstance(reduced, QuotientNetworkGame):  # the symmetric form of the same equilibrium
+        sol.controller = reduced.symmetrise(sol.controller, "controller")
+        sol.attacker = reduced.symmetrise(sol.attacker, "attacker")
+    if reduced is not game:
+        sol.extra["n_quotient_states"] = reduced.n_states
+        sol.controller, sol.attacker = reduced.expand(sol.controller, "controller"), reduced.expand(sol.attacker,
+                                                                                                    "attacker")
+        sol.relative_values = reduced.expand_values(sol.relative_values)
     sol.solve_s = time.perf_counter() - t0
     return sol
 

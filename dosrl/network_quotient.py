@@ -1,0 +1,297 @@
+"""A network game on its symmetric quotient: identical links are exchangeable (``game.symmetry``).
+
+Links with the same ``lam``, ``lam_a``, ``c_s``, ``c_a`` and state-cost table (the same plant, as
+far as the scheduling game can tell) form a group (:meth:`~dosrl.network.NetworkGame.link_groups`).
+Permuting the links of a group maps the game onto itself, so the game has an equilibrium in
+symmetric strategies, and a best response to a symmetric policy can be taken symmetric
+(docs/networks.md, "The symmetric quotient"). Such strategies live on the *representatives*: the
+holding-time vectors whose entries are non-decreasing along each group's links (in link order).
+
+:class:`QuotientNetworkGame` is the game on those representatives. A state is a representative;
+an action is, as in the product game, a subset of links, read as "these positions of the sorted
+vector". The step's law is the product law lumped onto the orbits: from representative ``q``
+under the actions ``(T, J)``, arrival set ``r`` leads to the product state ``n(q, r)``, whose
+sorted form is the next representative, so
+
+    P(q -> q') = sum_{r : sort(n(q, r)) = q'} P(r | T, J),
+
+and the stage cost, paid at the next state, is invariant under the permutations. For any
+quotient pair the product pair :meth:`~QuotientNetworkGame.expand` builds (at the product state
+``s = sigma(q)`` the action ``sigma(T)``, averaged over the permutations that fix ``q``, so that
+the product pair is invariant under every permutation of a group) induces a product chain that
+is lumpable onto the quotient with exactly this law: values, relative values (``u_s = u_q``),
+NashConv and the per-link rates (a group's links share the mean of its positions) are those of the
+product pair, and the stationary law of ``q`` is the product law's mass on its orbit.
+
+Representatives are numbered group by group in mixed radix (group 0 slowest); within a group a
+sorted vector ``a_0 <= ... <= a_{n-1}`` has the colex rank ``sum_i C(a_i + i, i + 1)``, so index 0
+is the all-zero state, as in the product game. Everything else (the factored solves, the
+tabular form, best responses) is :class:`~dosrl.network.NetworkGame`'s, on these arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from itertools import combinations
+
+import numpy as np
+
+from .errors import ConfigError
+from .network import MAX_EXACT_CELLS, MAX_EXACT_STATES, NetworkGame, _members
+
+__all__ = ["QuotientNetworkGame", "quotient", "quotient_size", "game_for_signature", "policy_at",
+           "MAX_EXPAND_CELLS"]
+
+# A product policy of more cells than this (S m + S n float64, about 1.6 GB) is not built:
+# policy.npz then holds the representatives, and Monte Carlo (product states) is refused.
+MAX_EXPAND_CELLS = 100_000_000
+
+
+def quotient_size(N: int, groups) -> int:
+    """The number of representatives: ``prod_g C(N + |g| - 1, |g|)``."""
+    return math.prod(math.comb(N + len(g) - 1, len(g)) for g in groups)
+
+
+def _binomials(n: int, k: int) -> np.ndarray:
+    """``C[v, j] = C(v, j)`` for ``v < n``, ``j <= k`` (int64)."""
+    C = np.zeros((n, k + 1), dtype=np.int64)
+    C[:, 0] = 1
+    for v in range(1, n):
+        C[v, 1:] = C[v - 1, 1:] + C[v - 1, :-1]
+    return C
+
+
+def _group_multisets(N: int, size: int) -> np.ndarray:
+    """``[C(N + size - 1, size), size]``: every sorted vector of ``size`` holding times, in colex order."""
+    out = np.array(list(combinations(range(N + size - 1), size)), dtype=np.int64).reshape(-1, size)
+    out = out - np.arange(size)  # b_i = a_i + i strictly increasing  <->  a non-decreasing
+    C = _binomials(N + size, size)
+    rank = C[out + np.arange(size), np.arange(1, size + 1)].sum(1)
+    sorted_out = np.empty_like(out)
+    sorted_out[rank] = out
+    return sorted_out
+
+
+@dataclass(frozen=True, repr=False)
+class QuotientNetworkGame(NetworkGame):
+    """A :class:`~dosrl.network.NetworkGame` on its representatives (see the module docstring):
+    ``n_states`` counts representatives, ``taus()`` lists them, policies are ``[n_states, k]`` over
+    them. ``n_product_states`` is the product space's size; :meth:`expand` writes a quotient
+    policy over the product states."""
+
+    groups: tuple[tuple[int, ...], ...] = ()
+
+    # -- the representatives ---------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        return quotient_size(self.N, self.groups)
+
+    @property
+    def n_product_states(self) -> int:
+        return self.N ** self.K
+
+    @property
+    def _radix(self) -> np.ndarray:
+        counts = [math.comb(self.N + len(g) - 1, len(g)) for g in self.groups]
+        return np.array([math.prod(counts[i + 1:]) for i in range(len(counts))], dtype=np.int64)
+
+    def taus(self, states=None) -> np.ndarray:
+        """``[len(states), K]``: the representative (sorted within each group) of each state index."""
+        if "reps" not in self._cache:
+            per = [_group_multisets(self.N, len(g)) for g in self.groups]
+            idx = np.indices([len(p) for p in per]).reshape(len(per), -1)  # mixed radix, group 0 slowest
+            reps = np.empty((idx.shape[1], self.K), dtype=np.int64)
+            for g, p, i in zip(self.groups, per, idx):
+                reps[:, list(g)] = p[i]
+            self._cache["reps"] = reps
+        reps = self._cache["reps"]
+        return reps if states is None else reps[np.asarray(states)]
+
+    def index(self, tau) -> np.ndarray:
+        """The representative's index of each holding-time vector (``[..., K]``, any order within groups)."""
+        tau = np.asarray(tau, dtype=np.int64)
+        if tau.shape[-1] != self.K or np.any(tau < 0) or np.any(tau >= self.N):
+            raise ConfigError(f"a holding-time vector here has K = {self.K} entries in 0..{self.N - 1}, "
+                              f"got shape {list(tau.shape)} with values {int(tau.min())}..{int(tau.max())}")
+        C = self._cache.setdefault("binom", _binomials(self.N + self.K, self.K))
+        out = np.zeros(tau.shape[:-1], dtype=np.int64)
+        for g, radix in zip(self.groups, self._radix):
+            a = np.sort(tau[..., list(g)], axis=-1)
+            n = len(g)
+            out += radix * C[a + np.arange(n), np.arange(1, n + 1)].sum(-1)
+        return out
+
+    @property
+    def next_states(self) -> np.ndarray:
+        """``[Q, R]``: the representative reached from ``q`` when exactly the links of set ``r`` arrive
+        (several sets may reach the same one: the lumped law sums them)."""
+        if "q_next" not in self._cache:
+            tau = self.taus()
+            grown = np.minimum(tau + 1, self.N - 1)
+            arrive = _members(self.arrival_sets, self.K)
+            self._cache["q_next"] = np.stack([self.index(np.where(a, 0, grown)) for a in arrive], axis=1)
+        return self._cache["q_next"]
+
+    @property
+    def state_cost(self) -> np.ndarray:
+        """``[Q]``: ``sum_k c_k[tau_k]`` at every representative."""
+        if "q_cost" not in self._cache:
+            self._cache["q_cost"] = self.state_costs[np.arange(self.K), self.taus()].sum(1)
+        return self._cache["q_cost"]
+
+    def orbit_sizes(self) -> np.ndarray:
+        """``[Q]``: how many product states each representative stands for."""
+        tau = self.taus()
+        size = np.ones(len(tau))
+        for g in self.groups:
+            a = tau[:, list(g)]
+            mult = np.ones(len(tau))
+            for v in range(self.N):
+                mult *= np.array([math.factorial(c) for c in range(len(g) + 1)])[(a == v).sum(1)]
+            size *= math.factorial(len(g)) / mult
+        return size
+
+    def _link_rates(self, mu, x, y):
+        """Per link: each group's links share the mean of its positions' rates (the expanded pair is
+        invariant under the group's permutations)."""
+        p_t, p_a = super()._link_rates(mu, x, y)
+        for g in self.groups:
+            p_t[list(g)], p_a[list(g)] = p_t[list(g)].mean(), p_a[list(g)].mean()
+        return p_t, p_a
+
+    # -- from representatives to product states --------------------------------------------
+    def symmetrise(self, policy: np.ndarray, player: str) -> np.ndarray:
+        """The policy averaged, at each representative, over the permutations that fix it (within a
+        block of equal holding times only the number of chosen links matters). Every analysis here
+        reads a policy so: at a tie the players' positional choices are not jointly meaningful."""
+        key = "sym_" + player
+        if key not in self._cache:
+            members = self.transmits() if player == "controller" else self.jams()  # [k, K]
+            tau = self.taus()
+            # a block: the links of one group with equal holding times; its id is its first link
+            block = np.empty_like(tau)
+            for g in self.groups:
+                g = np.array(g)
+                block[:, g] = g[np.argmax(tau[:, g][:, :, None] == tau[:, g][:, None, :], axis=2)]
+            codes = (members[None].astype(np.int64) * (self.K + 1) ** block[:, None, :]).sum(-1)  # [Q, k]
+            rows = np.broadcast_to(np.arange(len(tau))[:, None], codes.shape)
+            _, inv = np.unique(np.stack([rows, codes], -1).reshape(-1, 2), axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            self._cache[key] = (inv, np.bincount(inv))
+        inv, count = self._cache[key]
+        p = np.asarray(policy, dtype=np.float64)
+        return (np.bincount(inv, p.reshape(-1), minlength=len(count)) / count)[inv].reshape(p.shape)
+
+    def evaluate_pair(self, x, y, eta=None):
+        return super().evaluate_pair(self.symmetrise(x, "controller"), self.symmetrise(y, "attacker"), eta)
+
+    def pair_chain(self, x, y):
+        return super().pair_chain(self.symmetrise(x, "controller"), self.symmetrise(y, "attacker"))
+
+    def reply_mdp(self, policy, player):
+        return super().reply_mdp(self.symmetrise(policy, "attacker" if player == "controller" else "controller"),
+                                 player)
+
+    def rows_at(self, policy: np.ndarray, player: str, tau) -> np.ndarray:
+        """``[B, k]``: the expanded policy's distributions at the product states ``tau [B, K]``."""
+        tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+        sym = self.symmetrise(policy, player)[self.index(tau)]  # [B, k] over the sorted positions
+        masks = self.controller_actions if player == "controller" else self.attacker_actions
+        lookup = np.full(2 ** self.K, -1, dtype=np.int64)
+        lookup[masks] = np.arange(len(masks))
+        # sigma: the i-th smallest of a group (position g[i] of the representative) sits at link g[order[i]]
+        target = np.empty_like(tau)
+        for g in self.groups:
+            g = np.array(g)
+            target[:, g] = g[np.argsort(tau[:, g], axis=1, kind="stable")]
+        members = _members(masks, self.K)
+        mapped = np.zeros((len(tau), len(masks)), dtype=np.int64)
+        for k in range(self.K):
+            mapped += members[None, :, k] * (np.int64(1) << target[:, None, k])
+        out = np.zeros_like(sym)
+        np.put_along_axis(out, lookup[mapped], sym, axis=1)
+        return out
+
+    def expand(self, policy: np.ndarray, player: str) -> np.ndarray:
+        """The quotient ``policy`` over the product states, ``[N^K, k]`` (row-major), refused with its
+        size past :data:`MAX_EXPAND_CELLS`."""
+        cells = self.n_product_states * policy.shape[1]
+        if cells > MAX_EXPAND_CELLS:
+            raise ConfigError(f"the symmetric policy over the product space would have {cells:,} cells "
+                              f"({self.n_product_states:,} states): more than {MAX_EXPAND_CELLS:,}; use "
+                              "dosrl.policy_at(game, policy, tau) state by state")
+        return self.rows_at(policy, player, self.product().taus())
+
+    def expand_values(self, values: np.ndarray) -> np.ndarray:
+        """A function of the representatives (relative values) over the product states."""
+        return np.asarray(values)[self.index(self.product().taus())]
+
+    def expand_law(self, law: np.ndarray) -> np.ndarray:
+        """A law on the representatives (the stationary law) spread evenly over each orbit."""
+        return (np.asarray(law) / self.orbit_sizes())[self.index(self.product().taus())]
+
+    def fits_product(self) -> bool:
+        """Whether :meth:`expand` builds the product policies (both players)."""
+        return self.n_product_states * (self.n_controller + self.n_attacker) <= MAX_EXPAND_CELLS
+
+    def product(self) -> NetworkGame:
+        """The same game on the product states (``symmetry = off``)."""
+        return NetworkGame(**{f.name: getattr(self, f.name) for f in fields(NetworkGame) if f.name != "_cache"})
+
+    # -- identity ----------------------------------------------------------------------------
+    def check_exact_size(self) -> None:
+        """Refuse, with one line, a quotient whose exact solve would not fit (it counts representatives)."""
+        cells = self.n_states * self.n_controller * self.n_attacker
+        if self.n_states > MAX_EXACT_STATES or cells > MAX_EXACT_CELLS:
+            raise ConfigError(
+                f"game=network with N = {self.N}, K = {self.K} (symmetry = {self.symmetry}) has {self.n_states:,} "
+                f"sorted states ({cells:,} stage-game cells): too large for the exact solver (at most "
+                f"{MAX_EXACT_STATES:,} states and {MAX_EXACT_CELLS:,} cells); use solver=minimax_dqn")
+
+    def signature(self) -> dict:
+        return {**super().signature(), "n_product_states": self.n_product_states,
+                "groups": [list(g) for g in self.groups]}
+
+    def summary(self, x: np.ndarray, y: np.ndarray) -> dict:
+        return {**super().summary(x, y), "n_states": self.n_product_states, "n_quotient_states": self.n_states,
+                "link_groups": [list(g) for g in self.groups]}
+
+    def __repr__(self) -> str:
+        return (f"QuotientNetworkGame(K = {self.K}, N = {self.N}: {self.n_states:,} sorted states of "
+                f"{self.n_product_states:,}, groups {[list(g) for g in self.groups]}, max_tx = {self.max_tx}, "
+                f"max_jam = {self.max_jam}, {self.objective})")
+
+
+def quotient(game: NetworkGame) -> NetworkGame:
+    """The game on its symmetric quotient where ``game.symmetry`` allows it and some links are
+    identical; else ``game`` itself (``symmetry = off``, or no two links alike)."""
+    if isinstance(game, QuotientNetworkGame) or not isinstance(game, NetworkGame) or game.symmetry == "off":
+        return game
+    groups = game.link_groups()
+    if all(len(g) == 1 for g in groups):
+        return game
+    return QuotientNetworkGame(**{f.name: getattr(game, f.name) for f in fields(NetworkGame) if f.name != "_cache"},
+                               groups=groups)
+
+
+def game_for_signature(game, signature: dict):
+    """The game a checkpoint's policies were made on: the quotient where its signature says so."""
+    if isinstance(game, NetworkGame) and "n_product_states" in dict(signature):
+        return quotient(game)
+    return game
+
+
+def policy_at(game: NetworkGame, policy: np.ndarray, tau, player: str = "controller") -> np.ndarray:
+    """The action distribution(s) ``policy`` plays at the holding-time vector(s) ``tau`` (``[K]`` or
+    ``[B, K]``): ``policy`` is over ``game``'s states (representatives or product states) or over
+    the product states of a quotient game (``policy.npz`` either way)."""
+    tau = np.asarray(tau, dtype=np.int64)
+    flat = np.atleast_2d(tau)
+    policy = np.asarray(policy)
+    policy = policy.reshape(-1, policy.shape[-1])  # policy.npz's [N]*K + [k] form
+    if isinstance(game, QuotientNetworkGame) and len(policy) == game.n_states:
+        out = game.rows_at(policy, player, flat)
+    else:
+        out = np.asarray(policy)[np.ravel_multi_index(tuple(flat.T), game.state_shape)]
+    return out[0] if tau.ndim == 1 else out
