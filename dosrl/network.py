@@ -384,6 +384,8 @@ def make_network_game(plants, *, N: int, lam=0.95, lam_a=0.4, c_s=2000.0, c_a=20
                     f"condition (20) fails for plant {k}: game.lam_a[{k}] = {lam_a[k]:g} <= 1 - 1/rho(A_{k})^2 = "
                     f"{threshold:.4g}, so a jammer on link {k} alone makes its cost unbounded; the truncated "
                     f"value depends strongly on game.N = {N}", stacklevel=2)
+    # YAML 1.1 (and so a command line's game.symmetry=off) reads on/off as booleans
+    symmetry = {True: "on", False: "off"}.get(symmetry, symmetry) if isinstance(symmetry, bool) else symmetry
     checks.choice("game.symmetry", symmetry, SYMMETRY)
     game = NetworkGame(K=K, N=N, lam=lam, lam_a=lam_a, c_s=c_s, c_a=c_a, max_tx=max_tx, max_jam=max_jam,
                        state_costs=costs, objective=objective, eta=eta, plants=plants, symmetry=symmetry)
