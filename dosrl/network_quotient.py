@@ -38,11 +38,15 @@ from itertools import combinations
 import numpy as np
 
 from .errors import ConfigError
-from .network import MAX_EXACT_CELLS, MAX_EXACT_STATES, NetworkGame, _members
+from .network import NetworkGame, _members
 
 __all__ = ["QuotientNetworkGame", "quotient", "quotient_size", "game_for_signature", "policy_at",
-           "MAX_EXPAND_CELLS"]
+           "MAX_EXPAND_CELLS", "MAX_QUOTIENT_STATES", "MAX_QUOTIENT_CELLS"]
 
+# The quotient is solved in its factored form (dosrl.solvers.exact): its largest arrays are the
+# stage games, S m n float64 (400 MB at this bound), and the [S, R] successors.
+MAX_QUOTIENT_STATES = 1_000_000
+MAX_QUOTIENT_CELLS = 50_000_000
 # A product policy of more cells than this (S m + S n float64, about 1.6 GB) is not built:
 # policy.npz then holds the representatives, and Monte Carlo (product states) is refused.
 MAX_EXPAND_CELLS = 100_000_000
@@ -243,11 +247,12 @@ class QuotientNetworkGame(NetworkGame):
     def check_exact_size(self) -> None:
         """Refuse, with one line, a quotient whose exact solve would not fit (it counts representatives)."""
         cells = self.n_states * self.n_controller * self.n_attacker
-        if self.n_states > MAX_EXACT_STATES or cells > MAX_EXACT_CELLS:
+        if self.n_states > MAX_QUOTIENT_STATES or cells > MAX_QUOTIENT_CELLS:
             raise ConfigError(
                 f"game=network with N = {self.N}, K = {self.K} (symmetry = {self.symmetry}) has {self.n_states:,} "
-                f"sorted states ({cells:,} stage-game cells): too large for the exact solver (at most "
-                f"{MAX_EXACT_STATES:,} states and {MAX_EXACT_CELLS:,} cells); use solver=minimax_dqn")
+                f"sorted states ({cells:,} stage-game cells, {8 * cells / 1e9:.2g} GB a copy): too large for the "
+                f"exact solver (at most {MAX_QUOTIENT_STATES:,} states and {MAX_QUOTIENT_CELLS:,} cells); "
+                "use solver=minimax_dqn")
 
     def signature(self) -> dict:
         return {**super().signature(), "n_product_states": self.n_product_states,

@@ -158,8 +158,9 @@ def test_symmetry_on_refuses_links_that_differ_and_size_refusals_count_sorted_st
     assert not isinstance(quotient(network("game.lam_a=[0.4,0.5]")), QuotientNetworkGame)  # nothing to lump
     with pytest.raises(ConfigError, match=r"game.symmetry = 'sometimes' is not one of"):
         network("game.symmetry=sometimes")
-    big = quotient(network("game.plants=[null,null,null,null,null]", "game.N=30", "game.max_tx=2"))
-    with pytest.raises(ConfigError, match=r"N = 30, K = 5 \(symmetry = auto\) has 278,256 sorted states"):
+    big = quotient(network("game.plants=[null,null,null,null,null,null]", "game.N=30", "game.max_tx=2"))
+    with pytest.raises(ConfigError, match=r"N = 30, K = 6 \(symmetry = auto\) has 1,623,160 sorted states "
+                                          r"\(249,966,640 stage-game cells, 2 GB a copy\)"):
         solve(big)
 
 

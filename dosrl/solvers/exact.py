@@ -36,7 +36,7 @@ from ..evaluate import chain_values, mdp_policy_iteration, objective_eta
 from ..game import SchedulingGame
 from ..network import NetworkGame
 from ..network_quotient import QuotientNetworkGame, quotient
-from ..stochastic_game import TabularGame, strategy_iteration
+from ..stochastic_game import DIRECT_MAX_STATES, TabularGame, strategy_iteration
 from ..system import finite_horizon_riccati
 
 __all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular", "solve_network"]
@@ -167,7 +167,10 @@ def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) ->
     t0 = time.perf_counter()
     reduced = quotient(game)
     reduced.check_exact_size()
-    sol = solve_tabular(reduced.tabular(), tol=tol, max_iter=max_iter)
+    if isinstance(reduced, QuotientNetworkGame):
+        sol = _solve_factored(reduced, tol, max_iter)
+    else:
+        sol = solve_tabular(reduced.tabular(), tol=tol, max_iter=max_iter)
     if isinstance(reduced, QuotientNetworkGame):  # the symmetric form of the same equilibrium
         sol.controller = reduced.symmetrise(sol.controller, "controller")
         sol.attacker = reduced.symmetrise(sol.attacker, "attacker")
@@ -178,6 +181,34 @@ def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) ->
         sol.relative_values = reduced.expand_values(sol.relative_values)
     sol.solve_s = time.perf_counter() - t0
     return sol
+
+
+def _solve_factored(game: NetworkGame, tol: float, max_iter: int) -> Solution:
+    """Strategy iteration on a network game's factored law (never the ``S m n R`` cells of its
+    tabular form): the Shapley games ``Q_s(i, j) = c(i, j) + sum_r p_ij(r) (c(n(s, r)) + eta
+    u_{n(s, r)})`` from the ``[S, R]`` successors, sparse evaluations of the positional pairs."""
+    eta = game.eta_objective
+    probs, nxt, cost, act = game.outcome_probs, game.next_states, game.state_cost, game.action_cost
+
+    def shapley(u):
+        ahead = cost[nxt] if u is None else cost[nxt] + eta * u[nxt]  # [S, R]
+        return act[None] + np.einsum("ijr,sr->sij", probs, ahead)
+
+    def stage(Q):
+        return tuple(t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
+
+    def evaluate(x, y):  # the positional pair as it stands (NetworkGame's chain, not symmetrised)
+        return stochastic_game.chain_values(*NetworkGame.pair_chain(game, x, y), eta)
+
+    def reply(y, init):
+        return stochastic_game.mdp_policy_iteration(*NetworkGame.reply_mdp(game, y, "controller"), eta=eta,
+                                                    maximise=False, init=init)
+
+    x, y, residual, it, method = strategy_iteration(stage, evaluate, reply, shapley, tol, max_iter,
+                                                    normwise=game.n_states > DIRECT_MAX_STATES)
+    value, u = evaluate(x, y)
+    return Solution(objective="average" if eta == 1.0 else "discounted", value=value, controller=x, attacker=y,
+                    relative_values=u, iterations=it, residual=residual, extra={"method": method})
 
 
 def solve(game: SchedulingGame | NetworkGame | TabularGame, tol: float = 1e-11, max_iter: int = 500) -> Solution:
