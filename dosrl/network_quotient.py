@@ -241,18 +241,19 @@ class QuotientNetworkGame(NetworkGame):
 
     def product(self) -> NetworkGame:
         """The same game on the product states (``symmetry = off``)."""
-        return NetworkGame(**{f.name: getattr(self, f.name) for f in fields(NetworkGame) if f.name != "_cache"})
+        return NetworkGame(**_game_fields(self))
 
     # -- identity ----------------------------------------------------------------------------
     def check_exact_size(self) -> None:
         """Refuse, with one line, a quotient whose exact solve would not fit (it counts representatives)."""
         cells = self.n_states * self.n_controller * self.n_attacker
-        if self.n_states > MAX_QUOTIENT_STATES or cells > MAX_QUOTIENT_CELLS:
-            raise ConfigError(
-                f"game=network with N = {self.N}, K = {self.K} (symmetry = {self.symmetry}) has {self.n_states:,} "
-                f"sorted states ({cells:,} stage-game cells, {8 * cells / 1e9:.2g} GB a copy): too large for the "
-                f"exact solver (at most {MAX_QUOTIENT_STATES:,} states and {MAX_QUOTIENT_CELLS:,} cells); "
-                "use solver=minimax_dqn")
+        if self.n_states <= MAX_QUOTIENT_STATES and cells <= MAX_QUOTIENT_CELLS:
+            return
+        raise ConfigError(
+            f"game=network with N = {self.N}, K = {self.K} (symmetry = {self.symmetry}) has {self.n_states:,} "
+            f"sorted states ({cells:,} stage-game cells, {8 * cells / 1e9:.2g} GB a copy): too large for the "
+            f"exact solver (at most {MAX_QUOTIENT_STATES:,} states and {MAX_QUOTIENT_CELLS:,} cells); "
+            "use solver=minimax_dqn")
 
     def signature(self) -> dict:
         return {**super().signature(), "n_product_states": self.n_product_states,
@@ -276,8 +277,12 @@ def quotient(game: NetworkGame) -> NetworkGame:
     groups = game.link_groups()
     if all(len(g) == 1 for g in groups):
         return game
-    return QuotientNetworkGame(**{f.name: getattr(game, f.name) for f in fields(NetworkGame) if f.name != "_cache"},
-                               groups=groups)
+    return QuotientNetworkGame(**_game_fields(game), groups=groups)
+
+
+def _game_fields(game: NetworkGame) -> dict:
+    """What defines a :class:`NetworkGame` (its fields, less the cache of derived arrays)."""
+    return {f.name: getattr(game, f.name) for f in fields(NetworkGame) if f.name != "_cache"}
 
 
 def game_for_signature(game, signature: dict):
