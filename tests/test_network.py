@@ -234,7 +234,7 @@ def test_cli_writes_the_network_outputs(tmp_path):
 def test_cli_refuses_an_oversized_exact_solve(tmp_path):
     out = tmp_path / "big"
     proc = subprocess.run([sys.executable, "-m", "dosrl", "system=integrator", "game=network",
-                           "game.plants=[null,null,null]", "game.N=100", f"hydra.run.dir={out}"],
+                           "game.plants=[null,null,null]", "game.N=100", "game.symmetry=off", f"hydra.run.dir={out}"],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "1,000,000 states" in proc.stderr and "Traceback" not in proc.stderr
