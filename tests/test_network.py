@@ -151,7 +151,9 @@ def test_bad_network_input_names_the_field(override, field):
 
 
 def test_exact_solver_refuses_an_oversized_product_space():
-    g = network("system=integrator", "game.plants=[null,null,null,null]", "game.N=40", "game.max_tx=2")
+    # the product space (symmetry=off); the quotient's own refusal: tests/test_network_quotient.py
+    g = network("system=integrator", "game.plants=[null,null,null,null]", "game.N=40", "game.max_tx=2",
+                "game.symmetry=off")
     with pytest.raises(ConfigError, match=r"N = 40, K = 4 has 2,560,000 states.*solver=minimax_dqn"):
         solve(g)
 
@@ -236,7 +238,7 @@ def test_cli_writes_the_network_outputs(tmp_path):
 def test_cli_refuses_an_oversized_exact_solve(tmp_path):
     out = tmp_path / "big"
     proc = subprocess.run([sys.executable, "-m", "dosrl", "system=integrator", "game=network",
-                           "game.plants=[null,null,null]", "game.N=100", f"hydra.run.dir={out}"],
+                           "game.plants=[null,null,null]", "game.N=100", "game.symmetry=off", f"hydra.run.dir={out}"],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "1,000,000 states" in proc.stderr and "Traceback" not in proc.stderr
