@@ -216,6 +216,23 @@ class NetworkGame(PairAnalysis):
         T = sp.csr_array((P[keep], (rows[keep], cols[keep])), shape=(S * m * n, S))
         return TabularGame(self.stage_cost(), T, eta=self.eta_objective)
 
+    # -- the product space (a reduced representation, dosrl.network_quotient, maps onto it) -----
+    def product(self) -> NetworkGame:
+        """The same game on the product states: the game itself."""
+        return self
+
+    def fits_product(self) -> bool:
+        """Whether :meth:`expand` builds policies over the product states: always, here."""
+        return True
+
+    def expand(self, policy: np.ndarray, player: str) -> np.ndarray:
+        """``policy`` over the product states, ``[N^K, k]``: the policy itself, here."""
+        return policy
+
+    def expand_law(self, law: np.ndarray) -> np.ndarray:
+        """A law on this game's states over the product states: the law itself, here."""
+        return law
+
     def check_exact_size(self) -> None:
         """Refuse, with one line, a game whose exact solve would not fit (``solver=exact``)."""
         cells = self.n_states * self.n_controller * self.n_attacker

@@ -18,7 +18,6 @@ import numpy as np
 
 from ..checkpoint import atomic_write_npz
 from ..network import NetworkGame
-from ..network_quotient import QuotientNetworkGame
 from .report import EVAL_REFERENCE, nash_conv_text, time_line, value_lines, verdict_lines
 
 __all__ = ["write_network_files", "format_network_report", "format_network_eval", "POLICY_FILE"]
@@ -35,7 +34,7 @@ def write_network_files(out: Path, solver: str, game: NetworkGame, x: np.ndarray
     """``policy.npz`` (``summary["policy_file"]``) and, for K = 2, ``network.png`` (``summary["network_figure"]``)."""
     policy_file = Path(out) / POLICY_FILE
     stationary = summary["_stationary"]
-    if isinstance(game, QuotientNetworkGame) and not game.fits_product():
+    if not game.fits_product():
         # past the product space's size: the policies per representative (docs/networks.md)
         atomic_write_npz(policy_file, representatives=game.taus(), controller=x, attacker=y,
                          controller_actions=game.controller_actions, attacker_actions=game.attacker_actions,
@@ -43,8 +42,8 @@ def write_network_files(out: Path, solver: str, game: NetworkGame, x: np.ndarray
                                                for k in range(game.K)]), mapping=np.array(QUOTIENT_MAPPING))
         summary["policy_file"] = str(policy_file)
         return
-    if isinstance(game, QuotientNetworkGame):  # the same keys as a product-space solve
-        x, y, stationary = game.expand(x, "controller"), game.expand(y, "attacker"), game.expand_law(stationary)
+    # the same keys as a product-space solve (a quotient's pair expanded)
+    x, y, stationary = game.expand(x, "controller"), game.expand(y, "attacker"), game.expand_law(stationary)
     atomic_write_npz(policy_file, controller=x.reshape(*game.state_shape, -1),
                      attacker=y.reshape(*game.state_shape, -1), controller_actions=game.controller_actions,
                      attacker_actions=game.attacker_actions)

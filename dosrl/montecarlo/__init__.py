@@ -25,7 +25,6 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..network import NetworkGame
-from ..network_quotient import QuotientNetworkGame
 from .common import DEFAULT_BURN_IN, MCResult
 from .importance import choose_tilt, importance_variance
 from .network import network_monte_carlo
@@ -65,9 +64,9 @@ def monte_carlo(game, controller: np.ndarray, attacker: np.ndarray, **settings) 
             raise ConfigError(f"eval.{name} = {settings[name]!r} is a setting of single-plant games: a network game "
                               f"runs {name} = {single_plant!r}")
         settings.pop(name, None)
-    if isinstance(game, QuotientNetworkGame):  # simulated on the product states: the pair expanded
-        game, controller, attacker = game.product(), game.expand(controller, "controller"), game.expand(attacker,
-                                                                                                        "attacker")
+    # simulated on the product states (a symmetric quotient's pair expanded)
+    game, controller, attacker = game.product(), game.expand(controller, "controller"), game.expand(attacker,
+                                                                                                    "attacker")
     res = network_monte_carlo(game, controller, attacker, **settings)
     res.requested_method = method
     return res
