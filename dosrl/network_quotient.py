@@ -178,9 +178,18 @@ class QuotientNetworkGame(NetworkGame):
             for g in self.groups:
                 g = np.array(g)
                 block[:, g] = g[np.argmax(tau[:, g][:, :, None] == tau[:, g][:, None, :], axis=2)]
-            codes = (members[None].astype(np.int64) * (self.K + 1) ** block[:, None, :]).sum(-1)  # [Q, k]
-            rows = np.broadcast_to(np.arange(len(tau))[:, None], codes.shape)
-            _, inv = np.unique(np.stack([rows, codes], -1).reshape(-1, 2), axis=0, return_inverse=True)
+            # an action's class at a state: the multiset of the blocks of its links (sorted block
+            # ids, padded with -1), so that equivalent actions at a tie share a row key
+            size = int(members.sum(1).max()) if members.size else 0
+            links = np.full((members.shape[0], max(size, 1)), -1, dtype=np.int64)
+            for a_, row in enumerate(members):
+                chosen = np.flatnonzero(row)
+                links[a_, :chosen.size] = chosen
+            blocks = np.where(links[None] >= 0, block[:, np.maximum(links, 0)], -1)  # [Q, k, size]
+            blocks.sort(axis=-1)
+            rows = np.broadcast_to(np.arange(len(tau))[:, None, None], blocks.shape[:2] + (1,))
+            keys = np.concatenate([rows, blocks], -1).reshape(-1, blocks.shape[-1] + 1)
+            _, inv = np.unique(keys, axis=0, return_inverse=True)
             inv = inv.reshape(-1)
             self._cache[key] = (inv, np.bincount(inv))
         inv, count = self._cache[key]

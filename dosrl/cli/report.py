@@ -275,9 +275,10 @@ def verdict_lines(r: dict) -> list[str]:
     if ratio is not None and not 1 / STDERR_FACTOR <= ratio <= STDERR_FACTOR:
         head = (f"  note: the measured s.e. {r['stderr']:.3g} is {ratio:.2g}x the s.e. the exact second moments "
                 f"predict ({r['predicted_stderr']:.3g}), more than {STDERR_FACTOR:g}x apart: ")
-        if r.get("env") == "closed_loop":  # importance_variance is the holding-time chain's alone
-            lines.append(head + "the prediction is the holding-time chain's, without the plant's noise and the "
-                         "holding times past N-1, so on the closed loop the measured one is the one to read")
+        if r.get("env") == "closed_loop":  # importance_variance(untruncated=True) neglects cross-cycle terms
+            lines.append(head + "the prediction covers the uncapped holding times and the plant's noise but "
+                         "neglects the noise's correlations across cycles (docs/evaluation.md); a gap this "
+                         "large more likely means a heavy tail: read the measured one, and a longer run")
         else:
             by_predicted = (f"; with the predicted s.e., z = {v['verdict_z'] * ratio:+.2f}"
                             if v["verdict_z"] is not None else "")

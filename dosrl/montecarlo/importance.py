@@ -89,12 +89,17 @@ def importance_variance(game: SchedulingGame, controller: np.ndarray, attacker: 
     _, length, C, (E1, F1, factor) = _moments(joint_ext, game.success, game.action_cost, c, nxt, value, tilts,
                                               growth=g if closes else None)
     # E~[w^2; the cycle ends from state s] = prod_{i<s} F1_i * E1_s; past the last state the
-    # terms grow by F1 g^2 a step (V ~ c^2), summed in closed form
+    # terms grow by F1 g^2 a step (V ~ c^2), summed in closed form; for a stable plant (g = 1) V
+    # still grows linearly past the table, V[-1] + j (V[-1] - V[-2]): sum_j F1^j j = F1 / (1 - F1)^2
     reach = np.concatenate([np.ones((tilts.size, 1)), np.cumprod(F1[:, :-1], axis=1)], axis=1)
-    terms = reach * E1 * cycle_noise_variance(game.system, N_ext)[None]
+    V = cycle_noise_variance(game.system, N_ext)
+    terms = reach * E1 * V[None]
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         if closes:
-            terms[:, -1] /= 1.0 - F1[:, -1] * g**2
+            F = F1[:, -1]
+            terms[:, -1] /= 1.0 - F * g**2
+            if g == 1.0 and N_ext >= 2:
+                terms[:, -1] += reach[:, -1] * E1[:, -1] * (V[-1] - V[-2]) * F / (1.0 - F) ** 2
         var = (C + terms.sum(1)) * factor
         var = np.where(finite & np.isfinite(var) & (var >= 0), var, np.inf)
         resolved = closes | (ratio ** (N_ext - game.N) / np.maximum(1.0 - ratio, 1e-300) <= _TAIL_TOL)
