@@ -158,7 +158,10 @@ def test_cli_nash_q_writes_summary_checkpoint_and_tensorboard(tmp_path):
     assert summary["solver"] == "nash_q" and summary["env_steps"] >= 2_000_000
     assert summary["nash_conv"] <= 0.01 * summary["exact_value"]
     assert list((run / "tb" / "nash_q").glob("events.out.tfevents.*"))
-    assert " ms" not in proc.stdout.split("train time")[1].splitlines()[0]  # seconds, not 30868.51 ms
+    # the unit follows the size: seconds past one second (not 30868.51 ms), ms below it (a quiet
+    # machine trains this in about one second, so either can happen)
+    line = proc.stdout.split("train time")[1].splitlines()[0]
+    assert (" ms" in line) == (summary["solve_s"] < 1.0), (line, summary["solve_s"])
     assert len(summary["history"]) == 4 and summary["history"][0]["env_steps"] == 500_000
     # resume from the checkpoint with a larger budget; a checkpoint of another game is refused
     proc = run_dosrl(tmp_path, "solver=nash_q", "solver.algorithm=online", "game.N=12", "game.lam_a=0.5",
