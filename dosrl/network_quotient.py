@@ -234,15 +234,27 @@ class QuotientNetworkGame(NetworkGame):
             raise ConfigError(f"the symmetric policy over the product space would have {cells:,} cells "
                               f"({self.n_product_states:,} states): more than {MAX_EXPAND_CELLS:,}; use "
                               "dosrl.policy_at(game, policy, tau) state by state")
-        return self.rows_at(policy, player, self.product().taus())
+        return self.rows_at(policy, player, self._product_taus())
 
     def expand_values(self, values: np.ndarray) -> np.ndarray:
         """A function of the representatives (relative values) over the product states."""
-        return np.asarray(values)[self.index(self.product().taus())]
+        return np.asarray(values)[self._product_index()]
 
     def expand_law(self, law: np.ndarray) -> np.ndarray:
         """A law on the representatives (the stationary law) spread evenly over each orbit."""
-        return (np.asarray(law) / self.orbit_sizes())[self.index(self.product().taus())]
+        return (np.asarray(law) / self.orbit_sizes())[self._product_index()]
+
+    def _product_taus(self) -> np.ndarray:
+        """The product states ``[N^K, K]``, built once (a solve expands the pair and its law)."""
+        if "product_taus" not in self._cache:
+            self._cache["product_taus"] = self.product().taus()
+        return self._cache["product_taus"]
+
+    def _product_index(self) -> np.ndarray:
+        """Each product state's representative, built once."""
+        if "product_index" not in self._cache:
+            self._cache["product_index"] = self.index(self._product_taus())
+        return self._cache["product_index"]
 
     def fits_product(self) -> bool:
         """Whether :meth:`expand` builds the product policies (both players)."""
