@@ -153,12 +153,15 @@ def test_job_console_copies_prints_and_routes_a_library_logger(tmp_path, monkeyp
 
             noisylib.log.info("storage initialised")
             print("the report\n  second line")
+            print("a progress bar, no newline", end="")
     finally:
         root.removeHandler(handler)
         handler.close()
         sys.modules.pop("noisylib", None)
         logging.getLogger("noisylib").propagate = False
     out = capsys.readouterr().out
-    assert out == "the report\n  second line\n"  # printed once; the library's INFO not on the console
+    # printed once; the library's INFO not on the console
+    assert out == "the report\n  second line\na progress bar, no newline"
     log = (tmp_path / "dosrl.log").read_text()
     assert "storage initialised" in log and "the report\n  second line" in log
+    assert "a progress bar, no newline" in log  # the last piece, though it has no newline

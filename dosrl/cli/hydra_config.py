@@ -194,6 +194,12 @@ class _Tee:
     def flush(self) -> None:
         self._stream.flush()
 
+    def close(self) -> None:
+        """Log a last piece printed without its newline (``print(..., end="")``)."""
+        if self._pending:
+            _PRINTED.info(self._pending)
+            self._pending = ""
+
     def __getattr__(self, name):
         return getattr(self._stream, name)
 
@@ -214,10 +220,11 @@ def job_console():
     saved, _PRINTED.handlers[:] = list(_PRINTED.handlers), files
     _PRINTED.setLevel(logging.INFO)
     out = sys.stdout
-    sys.stdout = _Tee(out)
+    sys.stdout = tee = _Tee(out)
     try:
         yield
     finally:
+        tee.close()
         sys.stdout = out
         _PRINTED.handlers[:] = saved
 
