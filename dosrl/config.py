@@ -15,6 +15,7 @@ Hydra's own composition.
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 
 import yaml
@@ -110,10 +111,22 @@ def model_config(overrides: list[str] | None = None) -> dict:
         exists = OmegaConf.select(cfg, path, default="__missing__") != "__missing__"
         if add and exists:
             raise ConfigError(f"override {text!r}: {path} exists already (use {path}=... to change it)")
+        if not exists:  # + and ++ add keys only below an empty (null) slot, as on the command line
+            parent, _, leaf = path.rpartition(".")
+            node = OmegaConf.select(cfg, parent) if parent else cfg
+            if OmegaConf.is_dict(node):
+                _refuse_unknown(parent or "the config", leaf, node, prefix=f"override {text!r}: ")
         if not (add or force) and not exists:
             raise ConfigError(f"override {text!r}: there is no key {path} (use +{path}=... to add one)")
         OmegaConf.update(cfg, path, _parse_value(value), merge=False, force_add=True)
     return OmegaConf.to_container(cfg, resolve=True)
+
+
+def _refuse_unknown(section: str, key: str, keys, prefix: str = "") -> None:
+    """A key the loaded option does not define: refused (the model would silently ignore it)."""
+    close = difflib.get_close_matches(str(key), [str(k) for k in keys], n=1)
+    hint = f"did you mean {close[0]}?" if close else f"its keys: {', '.join(map(str, keys))}"
+    raise ConfigError(f"{prefix}{section} has no key {key} ({hint})")
 
 
 def build_model(overrides: list[str] | None = None, *, system: dict | None = None, game: dict | None = None,
@@ -121,8 +134,11 @@ def build_model(overrides: list[str] | None = None, *, system: dict | None = Non
     """The validated system and game of the project's config after ``overrides``, with the keys
     of ``system`` and ``game`` (plain dicts, e.g. ``game=dict(lam_a=0.55)``) set on top."""
     cfg = model_config(overrides)
-    cfg["system"].update(system or {})
-    cfg["game"].update(game or {})
+    for section, extra in (("system", system), ("game", game)):
+        for key in extra or {}:
+            if key not in cfg[section]:
+                _refuse_unknown(section, key, cfg[section])
+        cfg[section].update(extra or {})
     return model_from_config(cfg, warn=warn)
 
 

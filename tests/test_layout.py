@@ -168,3 +168,15 @@ def test_the_command_line_knows_every_learner():
     from dosrl.cli.training import LEARNERS
 
     assert SOLVERS == ("exact", *LEARNERS)
+
+
+def test_build_model_refuses_keys_the_option_does_not_define():
+    # the notebook API: a misspelt key would otherwise be ignored and the default game built
+    from dosrl.config import build_model
+    from dosrl.errors import ConfigError
+
+    for args, kw, named in ((["+game.lamm=0.3"], {}, "lamm"), (["++game.lamm=0.3"], {}, "lamm"),
+                            ([], {"game": {"lamm": 0.3}}, "lamm"), ([], {"system": {"AA": [[1.0]]}}, "AA")):
+        with pytest.raises(ConfigError, match=f"has no key {named}"):
+            build_model(args, **kw)
+    assert "lam_a = 0.55" in repr(build_model(game={"lam_a": 0.55})[1])  # a key it has still works
