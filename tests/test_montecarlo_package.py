@@ -98,7 +98,8 @@ def test_one_dispatcher_for_both_kinds_of_game(net, plant):
         assert via.requested_method == "kernel"
         assert {k: v for k, v in via.as_dict().items() if "seconds" not in k and k != "steps_per_s"} == \
                {k: v for k, v in direct.items() if "seconds" not in k and k != "steps_per_s"}
-    for bad, match in [({"method": "fused"}, "eval.method = 'fused'"), ({"tilt": 0.5}, "eval.tilt = 0.5"),
+    for bad, match in [({"method": "bogus"}, "eval.method = 'bogus'"), ({"method": "kernel", "tilt": 0.5},
+                                                                         "eval.tilt = 0.5"),
                        ({"start": "zero"}, "eval.start = 'zero'")]:
         with pytest.raises(ConfigError, match=match):
             monte_carlo(game, x, y, **settings, **bad)

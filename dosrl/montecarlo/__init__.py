@@ -13,8 +13,10 @@ methods sample the same law:
   arrival probabilities scaled by a ``tilt`` that minimises the estimator's exact variance.
 
 ``method="auto"`` (the default) runs ``importance`` where the plain estimator is unreliable,
-else ``fused`` (:mod:`.plant`). A network game is simulated by its environments' kernels
-(:mod:`.network`). ``T`` steps are spread over ``batch`` independent environments of
+else ``fused`` (:mod:`.plant`). A network game has the same four methods on its product states
+(:mod:`.network`: fused tables, :mod:`.network_fused`; cycles between visits of one state,
+:mod:`.network_importance`), and policies too large for tables run lazily
+(:mod:`.lazy`). ``T`` steps are spread over ``batch`` independent environments of
 ``ceil(T / batch)`` steps each; the tests check the methods against each other and against the
 exact predictions. The estimators and their start-up bias: ``docs/evaluation.md``.
 """
@@ -27,17 +29,26 @@ from ..errors import ConfigError
 from ..network import NetworkGame
 from .common import DEFAULT_BURN_IN, MCResult
 from .importance import choose_tilt, importance_variance
-from .network import network_monte_carlo
+from .lazy import RandomSubsetPolicy, SubsetPolicy, TableSubsetPolicy, lazy_network_monte_carlo
+from .network import NETWORK_METHODS, network_monte_carlo
+from .network_importance import network_tilt_bounds, network_untruncated_value
 from .plant import METHODS, plant_monte_carlo
 
 __all__ = [
     "DEFAULT_BURN_IN",
     "METHODS",
     "MCResult",
+    "NETWORK_METHODS",
+    "RandomSubsetPolicy",
+    "SubsetPolicy",
+    "TableSubsetPolicy",
     "choose_tilt",
     "importance_variance",
+    "lazy_network_monte_carlo",
     "monte_carlo",
     "network_monte_carlo",
+    "network_tilt_bounds",
+    "network_untruncated_value",
 ]
 
 
@@ -51,22 +62,21 @@ def monte_carlo(game, controller: np.ndarray, attacker: np.ndarray, **settings) 
     ``auto``, importance sampling where the plain estimator's tail diagnostic says it is
     unreliable, else ``fused``; ``importance``, regenerative, the channel tilted by ``tilt``,
     chosen to minimise the estimator's exact variance when None; ``fused``; ``kernel``) and
-    ``tilt``. A network game runs :func:`network_monte_carlo` (``method`` auto or kernel).
+    ``tilt``. A network game runs :func:`network_monte_carlo` with the same ``method`` and
+    ``tilt`` (auto: importance sampling where the plain estimator is unreliable, else fused).
     """
     if not isinstance(game, NetworkGame):
         return plant_monte_carlo(game, controller, attacker, **settings)
     method = settings.pop("method", "auto")
-    if method not in ("auto", "kernel"):
-        raise ConfigError(f"eval.method = {method!r}: a network game is simulated by its environments' kernels "
-                          "(eval.method=auto or kernel)")
-    for name, single_plant in (("tilt", None), ("start", "stationary")):
-        if settings.get(name, single_plant) != single_plant:
-            raise ConfigError(f"eval.{name} = {settings[name]!r} is a setting of single-plant games: a network game "
-                              f"runs {name} = {single_plant!r}")
-        settings.pop(name, None)
+    if method not in NETWORK_METHODS:
+        raise ConfigError(f"eval.method = {method!r}: a network game runs one of {', '.join(NETWORK_METHODS)}")
+    if settings.get("start", "stationary") != "stationary":
+        raise ConfigError(f"eval.start = {settings['start']!r} is a setting of single-plant games: a network game "
+                          "runs start = 'stationary'")
+    settings.pop("start", None)
     # simulated on the product states (a symmetric quotient's pair expanded)
     game, controller, attacker = game.product(), game.expand(controller, "controller"), game.expand(attacker,
                                                                                                     "attacker")
-    res = network_monte_carlo(game, controller, attacker, **settings)
+    res = network_monte_carlo(game, controller, attacker, method=method, **settings)
     res.requested_method = method
     return res
