@@ -89,7 +89,22 @@ class NetworkKind(Kind):
                               "best_response")
 
     def mc_extra(self, res, method: str) -> dict:
-        return {"requested_method": method}
+        # added keys (docs/evaluation.md, "Networks"): the diagnostics of the fused and importance
+        # methods (None from the kernel path), and the closed loop's uncapped prediction
+        untruncated = res.predicted_cost_untruncated
+        return {
+            "requested_method": method,
+            "rare_state_share": res.rare_state_share,
+            "reliable": res.reliable,
+            "predicted_cost_untruncated": untruncated,
+            "z_score_untruncated": ((res.avg_cost - untruncated) / res.stderr
+                                    if untruncated is not None and res.stderr > 0 else None),
+            "tilt": res.tilt,
+            "tilt_depth": getattr(res, "tilt_depth", None),
+            "ess": res.ess,
+            "cycles": res.cycles,
+            "predicted_stderr": res.predicted_stderr,
+        }
 
 
 PLANT, NETWORK = Kind(), NetworkKind()

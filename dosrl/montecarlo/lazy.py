@@ -23,6 +23,7 @@ from .. import checks
 from ..errors import ConfigError
 from ..network import NetworkGame
 from .common import Budget, MCResult, batch_mean, build_result
+from .network_fused import step_threads
 
 __all__ = ["RandomSubsetPolicy", "SubsetPolicy", "TableSubsetPolicy", "lazy_network_monte_carlo"]
 
@@ -117,17 +118,18 @@ def lazy_network_monte_carlo(game: NetworkGame, controller: SubsetPolicy, attack
     total = torch.zeros(run.batch, **f64)
     tx, jam = torch.zeros(K, **f64), torch.zeros(K, **f64)
     t0 = time.perf_counter()
-    for t in range(run.burn_in + run.steps):
-        T_set = _checked("controller", controller.sample(tau, run.gen), run.batch, K, game.max_tx, "game.max_tx")
-        J_set = _checked("attacker", attacker.sample(tau, run.gen), run.batch, K, game.max_jam, "game.max_jam")
-        p = torch.where(J_set, lam_a, lam) * T_set
-        arrived = torch.rand(run.batch, K, generator=run.gen, **f64) < p
-        tau = torch.where(arrived, 0, (tau + 1).clamp_(max=N - 1))
-        if t >= run.burn_in:
-            Tf, Jf = T_set.to(torch.float64), J_set.to(torch.float64)
-            total += Tf @ c_s - Jf @ c_a + flat.index_select(0, (tau + offset).reshape(-1)).reshape(run.batch, K).sum(1)
-            tx += Tf.sum(0)
-            jam += Jf.sum(0)
+    with step_threads(run.batch):
+        for t in range(run.burn_in + run.steps):
+            T_set = _checked("controller", controller.sample(tau, run.gen), run.batch, K, game.max_tx, "game.max_tx")
+            J_set = _checked("attacker", attacker.sample(tau, run.gen), run.batch, K, game.max_jam, "game.max_jam")
+            p = torch.where(J_set, lam_a, lam) * T_set
+            arrived = torch.rand(run.batch, K, generator=run.gen, **f64) < p
+            tau = torch.where(arrived, 0, (tau + 1).clamp_(max=N - 1))
+            if t >= run.burn_in:
+                Tf, Jf = T_set.to(torch.float64), J_set.to(torch.float64)
+                total += Tf @ c_s - Jf @ c_a + flat.index_select(0, (tau + offset).reshape(-1)).reshape(-1, K).sum(1)
+                tx += Tf.sum(0)
+                jam += Jf.sum(0)
     seconds = time.perf_counter() - t0
     avg, stderr = batch_mean(total, run)
     n = run.measured

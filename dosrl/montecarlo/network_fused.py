@@ -18,6 +18,8 @@ holding times are never capped there: ``e`` grows through ``A`` for as long as a
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import scipy.linalg as sla
 import torch
@@ -26,10 +28,26 @@ from ..envs import PlantLoop
 from ..network import NetworkGame
 from .common import Budget
 
-__all__ = ["ErrorLoops", "NetworkTables", "chunk_steps", "chunks", "link_patterns", "network_fused", "plant_blocks",
-           "tilted_outcomes"]
+__all__ = ["SINGLE_THREAD_BATCH", "ErrorLoops", "NetworkTables", "chunk_steps", "chunks", "link_patterns", "network_fused",
+           "plant_blocks", "step_threads", "tilted_outcomes"]
 
 _CHUNK = 2_000_000  # uniforms (and normals) drawn per call: chunk steps x batch
+# below this many environments a step's tensors are too small for intra-op threads to pay: on a
+# loaded machine each parallel section waited ~30 ms for its second thread, against 0.04 ms alone
+SINGLE_THREAD_BATCH = 50_000
+
+
+@contextmanager
+def step_threads(batch: int):
+    """Run the per-step loop on one thread below :data:`SINGLE_THREAD_BATCH` environments
+    (the caller's setting restored after)."""
+    before = torch.get_num_threads()
+    if batch < SINGLE_THREAD_BATCH and before > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _cumulative(p: np.ndarray, dev) -> torch.Tensor:
@@ -195,14 +213,15 @@ def network_fused(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Budget, 
     per = chunk_steps(run, 3 + (loops.n_noise if closed else 0))
     noises = chunks(run, steps, loops.n_noise, per, normal=True) if closed else None
     s, t = state, 0
-    for us in chunks(run, steps, 3, per):
-        zs = next(noises) if closed else None
-        for c in range(us.shape[0]):
-            pair, r, s, _ = tab.step(s, us[c])
-            cost = tab.action_cost.index_select(0, pair)
-            cost += loops.step(r, zs[c]) if closed else tab.state_cost.index_select(0, s)
-            if t >= run.burn_in:
-                total += cost
-                pairs += torch.bincount(pair, minlength=pairs.numel())
-            t += 1
+    with step_threads(run.batch):
+        for us in chunks(run, steps, 3, per):
+            zs = next(noises) if closed else None
+            for c in range(us.shape[0]):
+                pair, r, s, _ = tab.step(s, us[c])
+                cost = tab.action_cost.index_select(0, pair)
+                cost += loops.step(r, zs[c]) if closed else tab.state_cost.index_select(0, s)
+                if t >= run.burn_in:
+                    total += cost
+                    pairs += torch.bincount(pair, minlength=pairs.numel())
+                t += 1
     return total, tab.rates(pairs, run.measured)

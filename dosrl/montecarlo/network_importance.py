@@ -31,7 +31,15 @@ from ..errors import ConfigError
 from ..evaluate.tails import cost_tail
 from ..network import NetworkGame
 from .common import Budget, MCResult, build_result
-from .network_fused import ErrorLoops, NetworkTables, chunk_steps, chunks, link_patterns, tilted_outcomes
+from .network_fused import (
+    ErrorLoops,
+    NetworkTables,
+    chunk_steps,
+    chunks,
+    link_patterns,
+    step_threads,
+    tilted_outcomes,
+)
 
 __all__ = ["plain_tail_finite", "network_atom", "network_importance", "network_importance_variance", "network_tilt_bounds",
            "network_untruncated_value", "choose_network_tilt", "tilt_depths"]
@@ -341,7 +349,8 @@ def network_importance(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Bud
                       + ("fourth moment" if heavy else "variance")
                       + ": its standard error cannot be trusted (leave eval.tilt null to choose one)", stacklevel=4)
     t0 = time.perf_counter()
-    acc, simulated, cycles, measured = _cycles(game, x, y, run, chosen, depth, atom)
+    with step_threads(run.batch):
+        acc, simulated, cycles, measured = _cycles(game, x, y, run, chosen, depth, atom)
     seconds = time.perf_counter() - t0
     Y, X = acc["Y"], acc["X"]
     total_x = float(X.sum())
