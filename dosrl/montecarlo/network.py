@@ -33,7 +33,7 @@ from .network_importance import (
 __all__ = ["AUTO_EXACT_STATES", "NETWORK_METHODS", "choose_network_method", "network_monte_carlo"]
 
 # auto compares the exact variances of the plain and the tilted scheduling estimators up to here
-AUTO_EXACT_STATES = 30_000
+AUTO_EXACT_STATES = 5_000
 
 
 NETWORK_METHODS = ("auto", "importance", "fused", "kernel")
@@ -70,8 +70,8 @@ def network_monte_carlo(game: NetworkGame, controller: np.ndarray, attacker: np.
             raise ConfigError(f"eval.tilt = {tilt} is a setting of eval.method=importance or auto (the method is "
                               "kernel): leave it null")
         return _kernel(game, x, y, run)
-    ev = game.evaluate_pair(x, y)
-    rates = game.link_rates(x, y)
+    ev = game.evaluate_pair(x, y)  # (its stationary law and rates: one solve, not link_rates' second)
+    rates = {"p_transmit": ev.p_transmit.tolist(), "p_attack": ev.p_attack.tolist(), "stationary": ev.stationary}
     closed = env == "closed_loop"
     lqg = float(sum(p.lqg_constant for p in game.plants)) if closed else 0.0
     untruncated = network_untruncated_value(game, x, y) if closed else None
@@ -137,8 +137,9 @@ def choose_network_method(game: NetworkGame, x: np.ndarray, y: np.ndarray, env: 
         elif rare > 0.01:
             chosen = "importance"
         elif game.n_states <= AUTO_EXACT_STATES:
-            best, depth = choose_network_tilt(game, x, y, ev.value, atom)
-            var, _ = network_importance_variance(game, x, y, ev.value, atom, [1.0, best], depth)
+            mu = float(ev.stationary[atom])
+            best, depth = choose_network_tilt(game, x, y, ev.value, atom, mu_atom=mu)
+            var, _ = network_importance_variance(game, x, y, ev.value, atom, [1.0, best], depth, mu)
             if var[0] > 10.0 * var[1]:
                 chosen = "importance"
     return chosen, tilt if chosen == "importance" else None

@@ -220,7 +220,7 @@ def _solve(M: sp.csc_array, b: np.ndarray, lu=None) -> np.ndarray:
 
 
 def network_importance_variance(game: NetworkGame, x: np.ndarray, y: np.ndarray, value: float, atom: int,
-                                tilts, depth: int) -> tuple[np.ndarray, np.ndarray]:
+                                tilts, depth: int, mu_atom: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The scheduling estimator's exact asymptotic variance ``T Var = E~[w^2 D^2] E~[L] / E[L]^2``
     per tilt (the links at holding time ``>= depth`` tilted), and the tilted cycle's expected
     length ``E~[L]``.
@@ -235,6 +235,7 @@ def network_importance_variance(game: NetworkGame, x: np.ndarray, y: np.ndarray,
 
     three sparse solves with the matrix ``I - Q~`` (``Q~``: the ``p~ rho^2`` of the steps that
     do not end the cycle). ``inf`` where the solution is not positive (``rho(Q~) >= 1``).
+    ``mu_atom``: the atom's stationary probability, ``1 / E[L]`` (None: computed).
     """
     tilts = np.atleast_1d(np.asarray(tilts, dtype=np.float64))
     S, R = game.n_states, len(game.arrival_sets)
@@ -243,7 +244,7 @@ def network_importance_variance(game: NetworkGame, x: np.ndarray, y: np.ndarray,
     go = ~end
     sc = game.state_cost[nxt] - value  # [S, R]
     ac = game.action_cost  # [m, n]
-    mu_atom = float(game.stationary(x, y)[atom])
+    mu_atom = float(game.stationary(x, y)[atom]) if mu_atom is None else float(mu_atom)
     pattern = link_patterns(game, depth)
     out_var, out_len = np.full(tilts.size, np.inf), np.full(tilts.size, np.inf)
     rows = np.broadcast_to(np.arange(S)[:, None], (S, R))
@@ -279,18 +280,21 @@ def network_importance_variance(game: NetworkGame, x: np.ndarray, y: np.ndarray,
 
 def tilt_depths(game: NetworkGame) -> list[int]:
     """The depths :func:`choose_network_tilt` tries: from where a link's arrivals are tilted."""
-    return sorted({max(1, game.N // 4), max(1, game.N // 2), max(1, (3 * game.N) // 4), game.N - 1})
+    return sorted({max(1, game.N // 3), max(1, (2 * game.N) // 3), game.N - 1})
 
 
 def choose_network_tilt(game: NetworkGame, x: np.ndarray, y: np.ndarray, value: float, atom: int,
-                        top: float = 1.0, low: float = 0.0, depths=None) -> tuple[float, int]:
+                        top: float = 1.0, low: float = 0.0, depths=None, mu_atom: float | None = None
+                        ) -> tuple[float, int]:
     """The tilt in ``(low, top]`` and the depth (of :func:`tilt_depths`, or ``depths``) of least
-    :func:`network_importance_variance` (a grid of 10 tilts per depth, then 5 around the best);
-    ConfigError where none has a finite variance."""
-    grid = low + (top - low) * np.linspace(0.1, 1.0, 10)
+    :func:`network_importance_variance`: 4 tilts per depth, then 4 around the best (each
+    evaluation is four sparse solves on the product states); ConfigError where none has a finite
+    variance."""
+    mu_atom = float(game.stationary(x, y)[atom]) if mu_atom is None else mu_atom
+    grid = low + (top - low) * np.array([0.25, 0.5, 0.75, 1.0])
     best = (np.inf, 1.0, game.N - 1)
     for depth in tilt_depths(game) if depths is None else depths:
-        var, _ = network_importance_variance(game, x, y, value, atom, grid, depth)
+        var, _ = network_importance_variance(game, x, y, value, atom, grid, depth, mu_atom)
         k = int(np.argmin(var))
         if var[k] < best[0]:
             best = (float(var[k]), float(grid[k]), depth)
@@ -298,8 +302,8 @@ def choose_network_tilt(game: NetworkGame, x: np.ndarray, y: np.ndarray, value: 
         raise ConfigError("eval.method=importance: no eval.tilt gives a finite variance on this network pair; "
                           "use eval.method=fused")
     _, t, depth = best
-    fine = np.clip(t + (top - low) * np.linspace(-0.06, 0.06, 5), grid[0], grid[-1])
-    var_f, _ = network_importance_variance(game, x, y, value, atom, fine, depth)
+    fine = np.clip(t + (top - low) * np.array([-0.16, -0.08, 0.08, 0.16]), grid[0] / 2, grid[-1])
+    var_f, _ = network_importance_variance(game, x, y, value, atom, fine, depth, mu_atom)
     k = int(np.argmin(var_f))
     return (float(fine[k]), depth) if var_f[k] < best[0] else (t, depth)
 
@@ -318,12 +322,13 @@ def network_importance(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Bud
     fourth moment and ``ess >= 1000``). The depth is the result's ``tilt_depth`` attribute."""
     closed = run.env == "closed_loop"
     atom = network_atom(game, stationary)
+    mu = float(stationary[atom])
     heavy, finite, predicted = False, True, None
     if tilt is None:
-        chosen, depth = choose_network_tilt(game, x, y, value, atom)
+        chosen, depth = choose_network_tilt(game, x, y, value, atom, mu_atom=mu)
     else:
         chosen = float(tilt)
-        var = [network_importance_variance(game, x, y, value, atom, [chosen], d)[0][0] for d in tilt_depths(game)]
+        var = [network_importance_variance(game, x, y, value, atom, [chosen], d, mu)[0][0] for d in tilt_depths(game)]
         depth = tilt_depths(game)[int(np.argmin(var))]
     if closed:
         (v_lo, v_hi), (f_lo, f_hi) = network_tilt_bounds(game, x, y, depth)
@@ -336,9 +341,9 @@ def network_importance(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Bud
                               f"infinite variance on this network pair; allowed: {v_lo:.4g} < eval.tilt < {v_hi:.4g}")
         if tilt is None:
             lo, top = (f_lo, f_lo + 0.95 * (f_hi - f_lo)) if f_hi > 0 else (v_lo, v_lo + 0.95 * (v_hi - v_lo))
-            chosen, _ = choose_network_tilt(game, x, y, value, atom, top=top, low=lo, depths=[depth])
+            chosen, _ = choose_network_tilt(game, x, y, value, atom, top=top, low=lo, depths=[depth], mu_atom=mu)
         heavy = not (f_lo < chosen < f_hi or chosen == f_hi == 1.0)
-    var, length = network_importance_variance(game, x, y, value, atom, [chosen], depth)
+    var, length = network_importance_variance(game, x, y, value, atom, [chosen], depth, mu)
     if not closed:
         finite = bool(np.isfinite(var[0]))
     if run.T < length[0]:
