@@ -324,7 +324,15 @@ def network_importance(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Bud
     atom = network_atom(game, stationary)
     mu = float(stationary[atom])
     heavy, finite, predicted = False, True, None
-    if tilt is None:
+    if closed and tilt is None:
+        # the tilts of finite fourth moment (the deep blocks, at depth N - 1), then the best depth within them
+        (v_lo, v_hi), (f_lo, f_hi) = network_tilt_bounds(game, x, y)
+        if v_hi <= 0.0:
+            raise ConfigError("eval.method=importance: no eval.tilt gives the closed loop a finite variance on this "
+                              "network pair (its untruncated cost diverges); use eval.method=fused")
+        lo, top = (f_lo, f_lo + 0.95 * (f_hi - f_lo)) if f_hi > 0 else (v_lo, v_lo + 0.95 * (v_hi - v_lo))
+        chosen, depth = choose_network_tilt(game, x, y, value, atom, top=top, low=lo, mu_atom=mu)
+    elif tilt is None:
         chosen, depth = choose_network_tilt(game, x, y, value, atom, mu_atom=mu)
     else:
         chosen = float(tilt)
@@ -332,16 +340,9 @@ def network_importance(game: NetworkGame, x: np.ndarray, y: np.ndarray, run: Bud
         depth = tilt_depths(game)[int(np.argmin(var))]
     if closed:
         (v_lo, v_hi), (f_lo, f_hi) = network_tilt_bounds(game, x, y, depth)
-        if v_hi <= 0.0:
-            raise ConfigError("eval.method=importance: no eval.tilt gives the closed loop a finite variance on this "
-                              "network pair (its untruncated cost diverges); use eval.method=fused")
-        inside = v_lo < chosen < v_hi or chosen == v_hi == 1.0
-        if tilt is not None and not inside:
-            raise ConfigError(f"eval.tilt = {tilt:.4g} gives the closed loop's importance-sampling estimator an "
+        if not (v_lo < chosen < v_hi or chosen == v_hi == 1.0):
+            raise ConfigError(f"eval.tilt = {chosen:.4g} gives the closed loop's importance-sampling estimator an "
                               f"infinite variance on this network pair; allowed: {v_lo:.4g} < eval.tilt < {v_hi:.4g}")
-        if tilt is None:
-            lo, top = (f_lo, f_lo + 0.95 * (f_hi - f_lo)) if f_hi > 0 else (v_lo, v_lo + 0.95 * (v_hi - v_lo))
-            chosen, _ = choose_network_tilt(game, x, y, value, atom, top=top, low=lo, depths=[depth], mu_atom=mu)
         heavy = not (f_lo < chosen < f_hi or chosen == f_hi == 1.0)
     var, length = network_importance_variance(game, x, y, value, atom, [chosen], depth, mu)
     if not closed:
