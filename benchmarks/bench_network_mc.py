@@ -25,6 +25,8 @@ import warnings
 
 from dosrl.config import build_model
 from dosrl.montecarlo import network_monte_carlo, network_untruncated_value
+from dosrl.montecarlo.common import Budget, batch_mean
+from dosrl.montecarlo.network import _steps as _kernel_steps
 from dosrl.montecarlo.network_fused import step_threads
 from dosrl.solvers.exact import solve
 
@@ -48,7 +50,21 @@ def _pair(K: int):
     return product, x, y, time.perf_counter() - t0
 
 
-def _run(game, x, y, env, method, **kw):
+class _Timed:
+    """A kernel run's figures, its simulation loop timed alone (``network_monte_carlo``'s own
+    ``seconds`` for ``kernel`` include the exact analysis, tens of seconds at K = 3 and 4)."""
+
+    def __init__(self, game, x, y, env, T, batch, stationary):
+        run = Budget.check(env, T, batch, BURN_IN if env == "closed_loop" else 0, 0, "cpu")
+        t0 = time.perf_counter()
+        total, _, _ = _kernel_steps(game, x, y, run, stationary)
+        self.seconds = time.perf_counter() - t0
+        self.avg_cost, self.stderr = batch_mean(total, run)
+        self.simulated_steps, self.tilt = run.simulated, None
+        self.steps_per_s = run.simulated / self.seconds
+
+
+def _run(game, x, y, env, method, stationary=None):
     T, batch = BUDGET[method]
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -56,8 +72,11 @@ def _run(game, x, y, env, method, **kw):
         # every method on one thread (the fused ones take one below 50,000 environments themselves:
         # on the shared machine a parallel section waited ~30 ms for its second thread)
         with step_threads(batch):
-            r = network_monte_carlo(game, x, y, env=env, T=T, batch=batch, seed=0, method=method, burn_in=BURN_IN,
-                                    **kw)
+            if method == "kernel":
+                r = _Timed(game, x, y, env, T, batch, stationary)
+            else:
+                r = network_monte_carlo(game, x, y, env=env, T=T, batch=batch, seed=0, method=method,
+                                        burn_in=BURN_IN)
     return r, time.perf_counter() - t0
 
 
@@ -66,10 +85,11 @@ def speed(Ks) -> list[dict]:
     for K in Ks:
         game, x, y, solve_s = _pair(K)
         print(f"K = {K}: {game.n_states:,} product states, pair solved and expanded in {solve_s:.1f} s")
+        stationary = game.evaluate_pair(x, y).stationary
         for env in ("scheduling", "closed_loop"):
             row = {"K": K, "env": env, "n_states": game.n_states}
             for method in ("kernel", "fused") + (("importance",) if K <= 2 else ()):
-                r, wall = _run(game, x, y, env, method)
+                r, wall = _run(game, x, y, env, method, stationary)
                 row[method] = {"steps_per_s": r.steps_per_s, "simulated_steps": r.simulated_steps,
                                "seconds": r.seconds, "wall_s": wall, "avg_cost": r.avg_cost, "stderr": r.stderr,
                                "tilt": r.tilt}

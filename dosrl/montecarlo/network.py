@@ -12,8 +12,8 @@ import warnings
 import numpy as np
 import torch
 
-from ..envs import NetworkKernel, NetworkLoopKernel
 from .. import checks
+from ..envs import NetworkKernel, NetworkLoopKernel
 from ..errors import ConfigError
 from ..evaluate import rare_state_share
 from ..network import NetworkGame
@@ -78,10 +78,17 @@ def network_monte_carlo(game: NetworkGame, controller: np.ndarray, attacker: np.
     rare = rare_state_share(game, x, y, run.measured, ev=ev)
     chosen, tilt = choose_network_method(game, x, y, env, method, tilt, rare, ev)
     if chosen == "importance":
-        res = network_importance(game, x, y, run, value=ev.value, lqg_constant=lqg, stationary=rates["stationary"],
-                                 tilt=tilt, untruncated=untruncated, rates_exact=rates)
-        res.rare_state_share = rare
-        return res
+        try:
+            res = network_importance(game, x, y, run, value=ev.value, lqg_constant=lqg,
+                                     stationary=rates["stationary"], tilt=tilt, untruncated=untruncated,
+                                     rates_exact=rates)
+        except ConfigError:
+            if method != "auto":
+                raise
+            res = None  # auto: no tilt of finite variance after all (or T below one cycle); the plain estimator
+        if res is not None:
+            res.rare_state_share = rare
+            return res
     state = torch.multinomial(torch.as_tensor(rates["stationary"], device=run.dev), run.batch, replacement=True,
                               generator=run.gen)
     t0 = time.perf_counter()

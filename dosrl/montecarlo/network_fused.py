@@ -28,8 +28,8 @@ from ..envs import PlantLoop
 from ..network import NetworkGame
 from .common import Budget
 
-__all__ = ["SINGLE_THREAD_BATCH", "ErrorLoops", "NetworkTables", "chunk_steps", "chunks", "link_patterns", "network_fused",
-           "plant_blocks", "step_threads", "tilted_outcomes"]
+__all__ = ["SINGLE_THREAD_BATCH", "ErrorLoops", "NetworkTables", "chunk_steps", "chunks", "link_patterns",
+           "network_fused", "plant_blocks", "step_threads", "tilted_outcomes"]
 
 _CHUNK = 2_000_000  # uniforms (and normals) drawn per call: chunk steps x batch
 # below this many environments a step's tensors are too small for intra-op threads to pay: on a

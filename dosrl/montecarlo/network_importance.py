@@ -41,10 +41,11 @@ from .network_fused import (
     tilted_outcomes,
 )
 
-__all__ = ["plain_tail_finite", "network_atom", "network_importance", "network_importance_variance", "network_tilt_bounds",
-           "network_untruncated_value", "choose_network_tilt", "tilt_depths"]
+__all__ = ["choose_network_tilt", "network_atom", "network_importance", "network_importance_variance",
+           "network_tilt_bounds", "network_untruncated_value", "plain_tail_finite", "tilt_depths"]
 
 _LU_STATES = 60_000  # sparse LU up to here; GMRES beyond
+_LU_TAIL = 5_000  # the same for the untruncated value's deep blocks
 
 
 def network_atom(game: NetworkGame, stationary: np.ndarray) -> int:
@@ -120,6 +121,17 @@ def _growth(sys_) -> float:
     return max(sys_.rho, 1.0) ** 2
 
 
+def _tail_solve(M: sp.csc_array, b: np.ndarray) -> np.ndarray:
+    """``M^-1 b`` for a tail's ``I - g P_k``: sparse LU on small blocks; GMRES past
+    :data:`_LU_TAIL` states (the LU of a block of three or more other links fills in), LU if it
+    does not converge."""
+    if M.shape[0] > _LU_TAIL:
+        z, info = spla.gmres(M, b, rtol=1e-13, atol=0.0, restart=100, maxiter=500)
+        if info == 0:
+            return z
+    return spla.spsolve(M, b)
+
+
 def network_untruncated_value(game: NetworkGame, x: np.ndarray, y: np.ndarray, ev=None) -> float:
     """Average cost ``J~`` of the pair with the holding times not capped at ``N - 1``, the
     policies reading the capped vector: what the closed loop pays beyond ``sum_k tr(S_k Q_k)``.
@@ -157,9 +169,9 @@ def network_untruncated_value(game: NetworkGame, x: np.ndarray, y: np.ndarray, e
             excess += v.sum() * (c[tau] - base)
             v = PkT @ v
         if closes:  # sum_j v_{D+j} g^j c(D) - base sum_j v_{D+j}
-            A = sp.eye_array(deep.size, format="csc") - sp.csc_array(Pk)
-            tail_g = spla.spsolve(sp.eye_array(deep.size, format="csc") - g * sp.csc_array(Pk).T, v)
-            tail_1 = spla.spsolve(A.T.tocsc(), v)
+            eye = sp.eye_array(deep.size, format="csc")
+            tail_g = _tail_solve(eye - g * sp.csc_array(PkT), v)
+            tail_1 = _tail_solve(eye - sp.csc_array(PkT), v)
             excess += c[stop] * float(np.sum(tail_g)) - base * float(np.sum(tail_1))
         total += excess
     return total
