@@ -314,7 +314,7 @@ def choose_network_tilt(game: NetworkGame, x: np.ndarray, y: np.ndarray, value: 
         raise ConfigError("eval.method=importance: no eval.tilt gives a finite variance on this network pair; "
                           "use eval.method=fused")
     _, t, depth = best
-    fine = np.clip(t + (top - low) * np.array([-0.16, -0.08, 0.08, 0.16]), grid[0] / 2, grid[-1])
+    fine = np.clip(t + (top - low) * np.array([-0.16, -0.08, 0.08, 0.16]), low + 0.125 * (top - low), grid[-1])
     var_f, _ = network_importance_variance(game, x, y, value, atom, fine, depth, mu_atom)
     k = int(np.argmin(var_f))
     return (float(fine[k]), depth) if var_f[k] < best[0] else (t, depth)
