@@ -165,29 +165,39 @@ class QuotientNetworkGame(NetworkGame):
         return p_t, p_a
 
     # -- from representatives to product states --------------------------------------------
+    def _blocks(self) -> np.ndarray:
+        """``[Q, K]``: each link's block at each representative, the links of one group with equal
+        holding times, named by the block's first link."""
+        if "blocks" not in self._cache:
+            tau = self.taus()
+            block = np.empty_like(tau)
+            for g in self.groups:
+                g = np.array(g)
+                block[:, g] = g[np.argmax(tau[:, g][:, :, None] == tau[:, g][:, None, :], axis=2)]
+            self._cache["blocks"] = block
+        return self._cache["blocks"]
+
+    def _action_blocks(self, block: np.ndarray, player: str) -> np.ndarray:
+        """``[B, k, size]``: the sorted blocks of each action's links (padded with -1) at each row of
+        ``block [B, K]``: equivalent actions at a tie (same count per tied block) share it."""
+        members = self.transmits() if player == "controller" else self.jams()  # [k, K]
+        size = int(members.sum(1).max()) if members.size else 0
+        links = np.full((members.shape[0], max(size, 1)), -1, dtype=np.int64)
+        for a_, row in enumerate(members):
+            chosen = np.flatnonzero(row)
+            links[a_, :chosen.size] = chosen
+        blocks = np.where(links[None] >= 0, block[:, np.maximum(links, 0)], -1)
+        blocks.sort(axis=-1)
+        return blocks
+
     def symmetrise(self, policy: np.ndarray, player: str) -> np.ndarray:
         """The policy averaged, at each representative, over the permutations that fix it (within a
         block of equal holding times only the number of chosen links matters). Every analysis here
         reads a policy so: at a tie the players' positional choices are not jointly meaningful."""
         key = "sym_" + player
         if key not in self._cache:
-            members = self.transmits() if player == "controller" else self.jams()  # [k, K]
-            tau = self.taus()
-            # a block: the links of one group with equal holding times; its id is its first link
-            block = np.empty_like(tau)
-            for g in self.groups:
-                g = np.array(g)
-                block[:, g] = g[np.argmax(tau[:, g][:, :, None] == tau[:, g][:, None, :], axis=2)]
-            # an action's class at a state: the multiset of the blocks of its links (sorted block
-            # ids, padded with -1), so that equivalent actions at a tie share a row key
-            size = int(members.sum(1).max()) if members.size else 0
-            links = np.full((members.shape[0], max(size, 1)), -1, dtype=np.int64)
-            for a_, row in enumerate(members):
-                chosen = np.flatnonzero(row)
-                links[a_, :chosen.size] = chosen
-            blocks = np.where(links[None] >= 0, block[:, np.maximum(links, 0)], -1)  # [Q, k, size]
-            blocks.sort(axis=-1)
-            rows = np.broadcast_to(np.arange(len(tau))[:, None, None], blocks.shape[:2] + (1,))
+            blocks = self._action_blocks(self._blocks(), player)  # [Q, k, size]
+            rows = np.broadcast_to(np.arange(len(blocks))[:, None, None], blocks.shape[:2] + (1,))
             keys = np.concatenate([rows, blocks], -1).reshape(-1, blocks.shape[-1] + 1)
             _, inv = np.unique(keys, axis=0, return_inverse=True)
             inv = inv.reshape(-1)
@@ -195,6 +205,35 @@ class QuotientNetworkGame(NetworkGame):
         inv, count = self._cache[key]
         p = np.asarray(policy, dtype=np.float64)
         return (np.bincount(inv, p.reshape(-1), minlength=len(count)) / count)[inv].reshape(p.shape)
+
+    def tie_classes(self) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        """The stage games' actions in classes of actions alike at a tie, per tie pattern.
+
+        Returns ``(pattern [Q], per_pattern)``: each representative's tie pattern (which links
+        share a block), and per pattern ``(Mc [m, c], Ma [n, d])``, the averaging matrices of the
+        players' classes (``M[a, c] = 1 / |c|`` for ``a`` in class ``c``, classes ordered by their
+        first action). A stage game ``Q_q`` is invariant under the permutations fixing ``q``
+        (they map the law and costs onto themselves), so it has an equilibrium uniform within
+        classes: the reduced game ``Mc' Q_q Ma`` (each entry the mean over a pair of classes) has
+        the same value, and its equilibrium ``(x, y)`` gives one of the full game's, ``(Mc x, Ma y)``,
+        each class's mass spread evenly over its members as :meth:`symmetrise` does
+        (docs/networks.md, "The symmetric quotient")."""
+        if "tie_classes" not in self._cache:
+            patterns, pattern = np.unique(self._blocks(), axis=0, return_inverse=True)
+            per = []
+            for b in patterns:
+                mats = []
+                for player in ("controller", "attacker"):
+                    blocks = self._action_blocks(b[None], player)[0]  # [k, size]
+                    _, first, label = np.unique(blocks, axis=0, return_index=True, return_inverse=True)
+                    order = np.argsort(np.argsort(first))  # classes numbered by their first action
+                    label = order[label.reshape(-1)]
+                    M = np.zeros((len(blocks), len(first)))
+                    M[np.arange(len(blocks)), label] = 1.0
+                    mats.append(M / M.sum(0))
+                per.append(tuple(mats))
+            self._cache["tie_classes"] = (pattern.reshape(-1), per)
+        return self._cache["tie_classes"]
 
     def evaluate_pair(self, x, y, eta=None):
         return super().evaluate_pair(self.symmetrise(x, "controller"), self.symmetrise(y, "attacker"), eta)

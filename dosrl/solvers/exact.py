@@ -26,6 +26,7 @@ chain's structure.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +40,8 @@ from ..network_quotient import QuotientNetworkGame, quotient
 from ..stochastic_game import DIRECT_MAX_STATES, TabularGame, strategy_iteration
 from ..system import finite_horizon_riccati
 
-__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular", "solve_network"]
+__all__ = ["Solution", "solve", "solve_stationary", "solve_finite", "solve_tabular", "solve_network",
+           "quotient_stage"]
 
 
 @dataclass(repr=False)
@@ -183,22 +185,92 @@ def solve_network(game: NetworkGame, tol: float = 1e-11, max_iter: int = 500) ->
     return sol
 
 
+def quotient_stage(game: NetworkGame, ahead: np.ndarray, reduce: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(val [S], x [S, m], y [S, n])``: the Shapley games ``Q_s(i, j) = c(i, j) + sum_r p_ij(r)
+    ahead[s, r]`` of every state of a network game, solved.
+
+    On a :class:`QuotientNetworkGame` with ``reduce`` each game is first reduced by the actions
+    alike at a tie (:meth:`QuotientNetworkGame.tie_classes`: on a representative only how many
+    links of each tied block are chosen matters): the reduced game on the classes has the same
+    value, and its equilibrium, spread evenly within classes, is one of the full game's (the
+    symmetric one). The reduced games are built from the class-averaged law, never the full
+    ``S m n`` cells, and solved in batches of one shape. At K = 8, N = 10 and ``max_tx = max_jam
+    = 2`` they have 23% of the full games' cells (docs/networks.md, "The symmetric quotient")."""
+    probs, act = game.outcome_probs, game.action_cost
+    if not (reduce and isinstance(game, QuotientNetworkGame)):
+        Q = act[None] + np.einsum("ijr,sr->sij", probs, ahead)
+        return tuple(t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
+    S = game.n_states
+    val, x, y = np.empty(S), np.empty((S, game.n_controller)), np.empty((S, game.n_attacker))
+    for Mc, Ma, reduced_act, reduced_probs, parts in _reduced_batches(game):
+        Q = np.concatenate([a[None] + (ahead[i] @ p.reshape(-1, p.shape[-1]).T).reshape(-1, *a.shape)
+                            for a, p, i in zip(reduced_act, reduced_probs, parts)])
+        with _one_thread():
+            v, xr, yr = (t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
+        lo = 0
+        for i, mc, ma in zip(parts, Mc, Ma):
+            sl = slice(lo, lo + len(i))
+            val[i], x[i], y[i] = v[sl], xr[sl] @ mc.T, yr[sl] @ ma.T
+            lo += len(i)
+    return val, x, y
+
+
+@contextmanager
+def _one_thread():
+    """Torch on one thread: the batched simplex is thousands of small operations, each of which
+    two threads must meet at; on a loaded 2-core machine a descheduled thread stalls every one of
+    them (K = 8, N = 10: 1.4 s a round on one thread, 10 to 27 s on two)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _reduced_batches(game: QuotientNetworkGame) -> list:
+    """The tie patterns grouped by their reduced games' shape: per shape, the patterns' class
+    matrices, reduced action costs ``Mc' c Ma`` and laws ``[c, d, R]``, and their states."""
+    if "reduced_batches" not in game._cache:
+        pattern, per = game.tie_classes()
+        order = np.argsort(pattern, kind="stable")
+        bounds = np.searchsorted(pattern[order], np.arange(len(per) + 1))
+        by_shape: dict[tuple[int, int], list] = {}
+        for p, (Mc, Ma) in enumerate(per):
+            states = order[bounds[p]:bounds[p + 1]]
+            if states.size:
+                by_shape.setdefault((Mc.shape[1], Ma.shape[1]), []).append((Mc, Ma, states))
+        batches = []
+        for items in by_shape.values():
+            Mc, Ma, parts = zip(*items)
+            batches.append((Mc, Ma, [mc.T @ game.action_cost @ ma for mc, ma in zip(Mc, Ma)],
+                            [np.einsum("ic,jd,ijr->cdr", mc, ma, game.outcome_probs) for mc, ma in zip(Mc, Ma)],
+                            parts))
+        game._cache["reduced_batches"] = batches
+    return game._cache["reduced_batches"]
+
+
 def _solve_factored(game: NetworkGame, tol: float, max_iter: int) -> Solution:
     """Strategy iteration on a network game's factored law (never the ``S m n R`` cells of its
     tabular form): the Shapley games ``Q_s(i, j) = c(i, j) + sum_r p_ij(r) (c(n(s, r)) + eta
-    u_{n(s, r)})`` from the ``[S, R]`` successors, sparse evaluations of the positional pairs."""
+    u_{n(s, r)})`` from the ``[S, R]`` successors, reduced by the actions alike at a tie
+    (:func:`quotient_stage`), sparse evaluations of the positional pairs."""
     eta = game.eta_objective
-    probs, nxt, cost, act = game.outcome_probs, game.next_states, game.state_cost, game.action_cost
+    nxt, cost, probs = game.next_states, game.state_cost, game.outcome_probs
 
-    def shapley(u):
-        ahead = cost[nxt] if u is None else cost[nxt] + eta * u[nxt]  # [S, R]
-        return act[None] + np.einsum("ijr,sr->sij", probs, ahead)
+    def shapley(u):  # what the stage games are built from: the continuation of each arrival set
+        return cost[nxt] if u is None else cost[nxt] + eta * u[nxt]  # [S, R]
 
-    def stage(Q):
-        return tuple(t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
+    def stage(ahead):
+        return quotient_stage(game, ahead)
 
     def evaluate(x, y):  # the positional pair as it stands (NetworkGame's chain, not symmetrised)
-        return stochastic_game.chain_values(*NetworkGame.pair_chain(game, x, y), eta)
+        # NetworkGame.pair_chain's law as one matrix product (BLAS) and a row-wise contraction
+        S, (m, n, R) = game.n_states, probs.shape
+        law = np.einsum("sjr,sj->sr", (x @ probs.reshape(m, n * R)).reshape(S, n, R), y)
+        r = np.einsum("si,ij,sj->s", x, game.action_cost, y) + (law * cost[nxt]).sum(1)
+        return stochastic_game.chain_values(r, game._sparse(law), eta)
 
     def reply(y, init):
         return stochastic_game.mdp_policy_iteration(*NetworkGame.reply_mdp(game, y, "controller"), eta=eta,
