@@ -1,18 +1,40 @@
-"""Network games (game=network): how far the exact solver scales, and both learners on product
-state spaces where it does not, judged by exact NashConv through the best responses.
+"""Network games (game=network): how far the exact solver scales, the K curve (exact on the
+product space and on the symmetric quotient, ADP, minimax-DQN), and both learners on product state
+spaces where the exact solver does not reach, judged by exact NashConv through the best responses.
 
-    python benchmarks/bench_network.py             # everything (about an hour on 2 cores)
+    python benchmarks/bench_network.py             # everything (hours on 2 cores; --dqn adds more)
     python benchmarks/bench_network.py --exact     # the exact solver's timings only (a minute)
     python benchmarks/bench_network.py --exact --out /tmp/network.json   # ... and the figures as JSON
+    python benchmarks/bench_network.py --curve --png /tmp/k.png --out /tmp/k.json   # the K curve only
+    python benchmarks/bench_network.py --curve --no-adp --k-max 8    # its exact part (about 5 min)
 
-Prints one table per part; the learners run through the command line (``python -m dosrl``) with
-``solver.time_limit`` and their default settings, as a user would run them.
+The K curve (``--curve``), at a fixed ``N`` (``--n``, default 10) for ``K = 1..--k-max``, in three
+families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, identical links with
+``max_tx = 1``, and heterogeneous links (``benchmarks/network_family.py``'s seeded draw,
+``random_network(K, --seed)``, ``max_tx = ceil(K / 2)``); ``max_jam = 1`` throughout. Per case:
+
+* the exact solve time on the product space (``symmetry=off``; "refused" past the exact solver's
+  size, "skipped" past ``--max-product-states``) and on the quotient (``symmetry=auto``; "n/a"
+  where no two links are alike), the value and the exact NashConv of the solved pair with its time;
+* ADP (``solver=adp`` through ``python -m dosrl``): its time and NashConv, exact where it reports
+  one, else its bounds (``nash_conv_lower``/``nash_conv_upper``); skipped with a note where
+  ``solver=adp`` does not exist (``--no-adp`` skips it too);
+* minimax-DQN's NashConv after ``--seconds`` (600) of training, for ``K <= 4``: opt-in with
+  ``--dqn`` (off by default: 600 s per case).
+
+``--png PATH`` draws NashConv (relative to the value) and time against K; ``--out PATH`` writes
+every table as stamped JSON. The exact timings run in this process with OpenBLAS on one thread
+(unless ``OPENBLAS_NUM_THREADS`` says otherwise; see bench_network_quotient.py). The learners run
+through the command line (``python -m dosrl``) with ``solver.time_limit`` and their default
+settings, as a user would run them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -21,11 +43,16 @@ from pathlib import Path
 
 import numpy as np
 
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads OpenBLAS (see the docstring)
+
 if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._results import write_json  # noqa: E402
+from benchmarks._results import REPO, write_json  # noqa: E402
+from benchmarks.network_family import random_network  # noqa: E402
 from dosrl.config import build_model  # noqa: E402
+from dosrl.errors import ConfigError  # noqa: E402
+from dosrl.network_quotient import QuotientNetworkGame, quotient  # noqa: E402
 from dosrl.solvers.exact import solve_network  # noqa: E402
 
 
@@ -54,17 +81,25 @@ def exact_part() -> dict:
     return {"exact": rows}
 
 
-def learn(overrides: list[str], solver: str, seconds: float) -> dict:
+def run_cli(overrides: list[str], solver: str, extra: list[str] = ()) -> dict:
+    """``python -m dosrl OVERRIDES solver=SOLVER EXTRA`` in a scratch run dir: its summary.json
+    (with ``wall_s``), or ``{"error": its last line}``."""
     with tempfile.TemporaryDirectory() as d:
-        cmd = [sys.executable, "-m", "dosrl", *overrides, f"solver={solver}", f"solver.time_limit={seconds}",
-               "solver.progress=false", f"hydra.run.dir={d}"]
+        cmd = [sys.executable, "-m", "dosrl", *overrides, f"solver={solver}", *extra, f"hydra.run.dir={d}"]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             return {"solver": solver, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"}
         s = json.loads((Path(d) / "summary.json").read_text())
+    return {**s, "solver": solver, "wall_s": time.perf_counter() - t0}
+
+
+def learn(overrides: list[str], solver: str, seconds: float) -> dict:
+    s = run_cli(overrides, solver, [f"solver.time_limit={seconds}", "solver.progress=false"])
+    if "error" in s:
+        return s
     return {"solver": solver, "value": s["value"], "nash_conv": s["nash_conv"], "env_steps": s["env_steps"],
-            "train_s": s["train_s"], "wall_s": time.perf_counter() - t0, "exact_value": s.get("exact_value")}
+            "train_s": s["train_s"], "wall_s": s["wall_s"], "exact_value": s.get("exact_value")}
 
 
 def learner_part(seconds: float) -> dict:
@@ -89,15 +124,185 @@ def learner_part(seconds: float) -> dict:
     return out
 
 
+FAMILIES = ("identical", "identical_tx1", "heterogeneous")
+
+
+def family_overrides(family: str, K: int, N: int, seed: int) -> tuple[list[str], int]:
+    """The overrides of one case of the K curve and its ``max_tx`` (``max_jam = 1``)."""
+    tx = 1 if family == "identical_tx1" else math.ceil(K / 2)
+    base = random_network(K, seed) if family == "heterogeneous" else ["game=network", plants(K)]
+    return [*base, f"game.N={N}", f"game.max_tx={tx}", "game.max_jam=1"], tx
+
+
+def exact_on(game) -> dict:
+    """Solve ``game`` and take the exact NashConv of its pair, both timed."""
+    t0 = time.perf_counter()
+    sol = solve_network(game)
+    solve_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    nc = game.nash_conv(sol.controller, sol.attacker)["nash_conv"]
+    return dict(states=game.n_states, solve_s=solve_s, value=sol.value, nash_conv=nc,
+                nash_conv_s=time.perf_counter() - t0)
+
+
+def curve_case(family: str, K: int, N: int, seed: int, max_product: int, adp: bool, dqn: float | None) -> dict:
+    overrides, tx = family_overrides(family, K, N, seed)
+    row = dict(family=family, K=K, N=N, max_tx=tx, max_jam=1, product_states=N ** K)
+    product = build_model([*overrides, "game.symmetry=off"], warn=False)[1]
+    try:
+        product.check_exact_size()
+        row["product"] = exact_on(product) if product.n_states <= max_product else "skipped"
+    except ConfigError:
+        row["product"] = "refused"
+    q = quotient(build_model(overrides, warn=False)[1])
+    if not isinstance(q, QuotientNetworkGame):
+        row["quotient"] = "n/a"
+    else:
+        try:
+            q.check_exact_size()
+            row["quotient"] = exact_on(q)
+        except ConfigError:
+            row["quotient"] = "refused"
+        row["quotient_states"] = q.n_states
+    exact = next((row[k] for k in ("quotient", "product") if isinstance(row[k], dict)), None)
+    row["value"] = exact["value"] if exact else None
+    if adp:
+        s = run_cli(overrides, "adp")
+        row["adp"] = s if "error" in s else {k: s.get(k) for k in (
+            "value", "nash_conv", "nash_conv_pct", "nash_conv_lower", "nash_conv_upper", "solve_s", "wall_s")}
+    if dqn is not None and K <= 4:
+        row["minimax_dqn"] = learn([*overrides, "solver.monitor_exact=false"], "minimax_dqn", dqn)
+    return row
+
+
+def _secs(part) -> str:
+    return f"{part['solve_s']:.2f}" if isinstance(part, dict) else str(part)
+
+
+def _pct(nc, value) -> float | None:
+    return None if nc is None or not value else 100.0 * nc / abs(value)
+
+
+def adp_nash_conv_pct(adp: dict, value) -> tuple[float | None, str]:
+    """ADP's NashConv in % of the (exact where known) value, and how it is known: exact, or its upper bound."""
+    if not isinstance(adp, dict) or "error" in adp:
+        return None, "-"
+    ref = value if value else adp.get("value")
+    if adp.get("nash_conv") is not None:
+        return _pct(adp["nash_conv"], ref), "exact"
+    if adp.get("nash_conv_upper") is not None:
+        return _pct(adp["nash_conv_upper"], ref), "upper"
+    return None, "-"
+
+
+def curve_part(N: int, k_max: int, seed: int, max_product: int, families, adp: bool, dqn: float | None) -> list:
+    if adp and not (REPO / "conf" / "solver" / "adp.yaml").exists():
+        print("note: solver=adp is not available in this checkout (conf/solver/adp.yaml); its columns are skipped")
+        adp = False
+    rows = []
+    print(f"\nthe K curve at N = {N}, max_jam = 1 (product: symmetry=off; quotient: symmetry=auto; seconds)")
+    print(f"{'family':>14} {'K':>2} {'tx':>2} {'product':>11} {'prod s':>8} {'sorted':>7} {'quot s':>8} "
+          f"{'value':>10} {'NashConv':>9} {'NC s':>6} {'ADP s':>7} {'ADP NC %':>12} {'DQN NC %':>9}")
+    for family in families:
+        for K in range(1, k_max + 1):
+            r = curve_case(family, K, N, seed, max_product, adp, dqn)
+            rows.append(r)
+            exact = next((r[k] for k in ("quotient", "product") if isinstance(r[k], dict)), None)
+            a = r.get("adp")
+            a_pct, how = adp_nash_conv_pct(a, r["value"])
+            a_s = (f"{a['solve_s']:.1f}" if a.get("solve_s") is not None else "-") if isinstance(a, dict) and \
+                "error" not in a else ("error" if isinstance(a, dict) else "-")
+            d = r.get("minimax_dqn")
+            d_pct = _pct(d.get("nash_conv"), r["value"] or d.get("value")) if isinstance(d, dict) and "error" not in d \
+                else None
+            print(f"{family:>14} {K:>2} {r['max_tx']:>2} {r['product_states']:>11,} {_secs(r['product']):>8} "
+                  f"{r.get('quotient_states', '-'):>7} {_secs(r['quotient']):>8} "
+                  f"{(exact['value'] if exact else float('nan')):>10.2f} "
+                  f"{(exact['nash_conv'] if exact else float('nan')):>9.2g} "
+                  f"{(exact['nash_conv_s'] if exact else float('nan')):>6.2f} {a_s:>7} "
+                  f"{(f'{a_pct:.3g} ({how})' if a_pct is not None else '-'):>12} "
+                  f"{(f'{d_pct:.3g}' if d_pct is not None else '-'):>9}", flush=True)
+    return rows
+
+
+def plot_curve(rows: list, path: Path) -> None:
+    """NashConv (% of the value) and time against K, one line per family and solver."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_nc, ax_t) = plt.subplots(1, 2, figsize=(11, 4.2))
+    floor = 1e-9  # an exact pair's NashConv is at rounding level: drawn at this floor
+    for i, family in enumerate(dict.fromkeys(r["family"] for r in rows)):
+        fr = [r for r in rows if r["family"] == family]
+        colour = f"C{i}"
+        for key, style in (("product", "s-"), ("quotient", "o-")):
+            pts = [(r["K"], r[key]) for r in fr if isinstance(r[key], dict)]
+            if pts:
+                ax_t.plot([k for k, _ in pts], [p["solve_s"] for _, p in pts], style, color=colour,
+                          label=f"{family}: exact, {key}")
+        pts = [(r["K"], next(r[k] for k in ("quotient", "product") if isinstance(r[k], dict))) for r in fr
+               if any(isinstance(r[k], dict) for k in ("quotient", "product"))]
+        if pts:
+            ax_nc.plot([k for k, _ in pts], [max(_pct(p["nash_conv"], p["value"]) or 0.0, floor) for _, p in pts],
+                       "o-", color=colour, label=f"{family}: exact")
+        adp = [(r["K"], r["adp"], *adp_nash_conv_pct(r.get("adp"), r["value"])) for r in fr if "adp" in r]
+        adp = [a for a in adp if a[2] is not None]
+        if adp:
+            ax_nc.plot([a[0] for a in adp], [max(a[2], floor) for a in adp], "^--", color=colour,
+                       label=f"{family}: ADP ({'/'.join(sorted({a[3] for a in adp}))})")
+            ax_t.plot([a[0] for a in adp], [a[1]["solve_s"] for a in adp], "^--", color=colour,
+                      label=f"{family}: ADP")
+        dqn = [(r["K"], _pct(r["minimax_dqn"].get("nash_conv"), r["value"] or r["minimax_dqn"].get("value")))
+               for r in fr if isinstance(r.get("minimax_dqn"), dict) and "error" not in r["minimax_dqn"]]
+        if dqn:
+            ax_nc.plot([k for k, _ in dqn], [v for _, v in dqn], "x:", color=colour, label=f"{family}: minimax-DQN")
+    N = rows[0]["N"] if rows else "?"
+    for ax, what in ((ax_nc, "NashConv, % of the value"), (ax_t, "solve time, s")):
+        ax.set_yscale("log")
+        ax.set_xlabel("K (links)")
+        ax.set_ylabel(what)
+        ax.grid(True, which="both", alpha=0.3)
+    ax_nc.set_title(f"exploitability, N = {N} (exact: drawn at {floor:g} when below)")
+    ax_t.set_title(f"time, N = {N}, max_jam = 1")
+    ax_nc.legend(fontsize=7)
+    ax_t.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--exact", action="store_true", help="only the exact solver's timings")
+    ap.add_argument("--curve", action="store_true", help="only the K curve")
     ap.add_argument("--seconds", type=float, default=600.0, help="training seconds per learner")
+    ap.add_argument("--n", type=int, default=10, help="the K curve's N (default 10)")
+    ap.add_argument("--k-max", type=int, default=8, help="the K curve's largest K (default 8)")
+    ap.add_argument("--seed", type=int, default=0, help="the heterogeneous family's draw (default 0)")
+    ap.add_argument("--families", default=",".join(FAMILIES), help=f"the K curve's families, of {list(FAMILIES)}")
+    ap.add_argument("--max-product-states", type=int, default=20_000,
+                    help="skip product-space solves past this many states (default 20,000)")
+    ap.add_argument("--no-adp", action="store_true", help="leave out the K curve's ADP columns")
+    ap.add_argument("--dqn", action="store_true", help="add minimax-DQN at --seconds to the K curve, K <= 4 (off: "
+                    "600 s a case)")
+    ap.add_argument("--png", type=Path, default=None, help="draw the K curve here (NashConv and time against K)")
     ap.add_argument("--out", "--json", dest="out", type=Path, default=None,
                     help="also write the figures as JSON here (default: print only)")
     a = ap.parse_args()
-    res = exact_part()
+    families = [f for f in a.families.split(",") if f]
+    bad = [f for f in families if f not in FAMILIES]
+    if bad:
+        ap.error(f"--families: {bad[0]!r} is not one of {list(FAMILIES)}")
+    res = {} if a.curve else exact_part()
     if not a.exact:
+        res["curve"] = curve_part(a.n, a.k_max, a.seed, a.max_product_states, families, not a.no_adp,
+                                  a.seconds if a.dqn else None)
+        if a.png:
+            plot_curve(res["curve"], a.png)
+    if not (a.exact or a.curve):
         res.update(learner_part(a.seconds))
     if a.out:
         write_json(a.out, res)

@@ -9,14 +9,23 @@ Each row: the quotient's size, the solve time and the time of an exact NashConv 
 pair (both best responses on the quotient), with the product-space solver's times and their
 ratio where it runs. Targets (2 cores): K = 4, N = 30, max_tx = 2: solve <= 30 s, NashConv
 <= 30 s; K = 5, N = 30, max_tx = 2: <= 10 min; K = 8, N = 10, max_tx = max_jam = 2: <= 2 min.
+
+OpenBLAS runs on one thread here unless ``OPENBLAS_NUM_THREADS`` says otherwise: the evaluations'
+GMRES is hundreds of vector operations, and on a loaded 2-core machine each threaded one waits for
+a descheduled thread (K = 8: 0.15 s an evaluation on one thread, 10 to 37 s on two). The batched
+simplex of the quotient's stage games runs on one torch thread for the same reason
+(dosrl.solvers.exact).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads OpenBLAS (see the docstring)
 
 if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

@@ -13,13 +13,15 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 import dosrl
 from dosrl.cli import network as cli_network
 from dosrl.config import build_model
 from dosrl.errors import ConfigError
+from dosrl import matrix_game
 from dosrl.network_quotient import QuotientNetworkGame, policy_at, quotient
-from dosrl.solvers.exact import solve
+from dosrl.solvers.exact import quotient_stage, solve
 
 SCALAR = "{A: [[1.1]], B: [[1.0]], C: [[1.0]], Q: [[1.0]], R: [[0.5]], W: [[1.0]], U: [[0.1]]}"
 
@@ -120,6 +122,33 @@ def test_a_product_game_with_symmetry_is_solved_on_the_quotient_and_expanded():
     sol = solve(network(*overrides))  # a NetworkGame, symmetry auto: product policies back
     assert sol.controller.shape == (g.n_states, g.n_controller) and sol.extra["n_quotient_states"] == q.n_states
     assert abs(g.nash_conv(sol.controller, sol.attacker)["nash_conv"]) < 1e-9 * sol.value
+
+
+@pytest.mark.parametrize("overrides, groups", CASES[1:] + [(["game.plants=[null,null,null,null,null]",
+                                                           "game.N=4", "game.max_tx=2", "game.max_jam=2"], [[0, 1, 2, 3, 4]])])
+def test_stage_games_reduced_by_tied_actions_have_the_full_games_value_and_equilibria(overrides, groups):
+    q, _ = pair_of(overrides)
+    rng = np.random.default_rng(11)
+    # continuation values of random relative values (not the solver's), so that most games are mixed
+    ahead = q.state_cost[q.next_states] + 300.0 * rng.standard_normal(q.n_states)[q.next_states]
+    val, x, y = quotient_stage(q, ahead)
+    # the full games, built here from the factored law and solved by HiGHS, one LP per game
+    Q = q.action_cost[None] + np.einsum("ijr,sr->sij", q.outcome_probs, ahead)
+    v_lp, _, _ = matrix_game.solve(torch.from_numpy(Q), method="lp")
+    close(val, v_lp.numpy())
+    spread = Q.max((1, 2)) - Q.min((1, 2))
+    gap = matrix_game.exploitability(torch.from_numpy(Q), torch.from_numpy(x), torch.from_numpy(y)).numpy()
+    assert np.all(gap <= 1e-9 * spread) and np.all(gap >= -1e-9 * spread)
+    close(x.sum(1), np.ones(q.n_states), 1e-12)
+    # the strategies are uniform within the classes of actions alike at a tie
+    close(q.symmetrise(x, "controller"), x, 1e-12)
+    close(q.symmetrise(y, "attacker"), y, 1e-12)
+    # ties reduce the games: the all-zero state's actions are one class per size
+    pattern, per = q.tie_classes()
+    Mc, Ma = per[pattern[0]]
+    if len(groups) == 1:
+        assert Mc.shape[1] == q.max_tx + 1 and Ma.shape[1] == q.max_jam + 1
+    close(quotient_stage(q, ahead, reduce=False)[0], val)
 
 
 def test_policy_at_is_the_average_over_the_permutations_that_sort_the_state():
