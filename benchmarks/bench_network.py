@@ -15,7 +15,9 @@ families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, id
 
 * the exact solve time on the product space (``symmetry=off``; "refused" past the exact solver's
   size, "skipped" past ``--max-product-states``) and on the quotient (``symmetry=auto``; "n/a"
-  where no two links are alike), the value and the exact NashConv of the solved pair with its time;
+  where no two links are alike; "skipped" where a best response's MDP would exceed
+  ``--max-reply-entries`` transition entries, as K = 8 with ``max_tx = 4`` does: 0.65e9), the
+  value and the exact NashConv of the solved pair (the quotient's where it runs) with its time;
 * ADP (``solver=adp`` through ``python -m dosrl``): its time and NashConv, exact where it reports
   one, else its bounds (``nash_conv_lower``/``nash_conv_upper``); skipped with a note where
   ``solver=adp`` does not exist (``--no-adp`` skips it too);
@@ -145,7 +147,8 @@ def exact_on(game) -> dict:
                 nash_conv_s=time.perf_counter() - t0)
 
 
-def curve_case(family: str, K: int, N: int, seed: int, max_product: int, adp: bool, dqn: float | None) -> dict:
+def curve_case(family: str, K: int, N: int, seed: int, max_product: int, max_reply: int, adp: bool,
+               dqn: float | None) -> dict:
     overrides, tx = family_overrides(family, K, N, seed)
     row = dict(family=family, K=K, N=N, max_tx=tx, max_jam=1, product_states=N ** K)
     product = build_model([*overrides, "game.symmetry=off"], warn=False)[1]
@@ -160,7 +163,9 @@ def curve_case(family: str, K: int, N: int, seed: int, max_product: int, adp: bo
     else:
         try:
             q.check_exact_size()
-            row["quotient"] = exact_on(q)
+            # a best response's MDP holds S m R transition entries (NashConv, Hoffman-Karp)
+            reply = q.n_states * q.n_controller * len(q.arrival_sets)
+            row["quotient"] = exact_on(q) if reply <= max_reply else "skipped"
         except ConfigError:
             row["quotient"] = "refused"
         row["quotient_states"] = q.n_states
@@ -195,7 +200,8 @@ def adp_nash_conv_pct(adp: dict, value) -> tuple[float | None, str]:
     return None, "-"
 
 
-def curve_part(N: int, k_max: int, seed: int, max_product: int, families, adp: bool, dqn: float | None) -> list:
+def curve_part(N: int, k_max: int, seed: int, max_product: int, max_reply: int, families, adp: bool,
+               dqn: float | None) -> list:
     if adp and not (REPO / "conf" / "solver" / "adp.yaml").exists():
         print("note: solver=adp is not available in this checkout (conf/solver/adp.yaml); its columns are skipped")
         adp = False
@@ -205,7 +211,7 @@ def curve_part(N: int, k_max: int, seed: int, max_product: int, families, adp: b
           f"{'value':>10} {'NashConv':>9} {'NC s':>6} {'ADP s':>7} {'ADP NC %':>12} {'DQN NC %':>9}")
     for family in families:
         for K in range(1, k_max + 1):
-            r = curve_case(family, K, N, seed, max_product, adp, dqn)
+            r = curve_case(family, K, N, seed, max_product, max_reply, adp, dqn)
             rows.append(r)
             exact = next((r[k] for k in ("quotient", "product") if isinstance(r[k], dict)), None)
             a = r.get("adp")
@@ -285,6 +291,9 @@ def main() -> None:
     ap.add_argument("--families", default=",".join(FAMILIES), help=f"the K curve's families, of {list(FAMILIES)}")
     ap.add_argument("--max-product-states", type=int, default=20_000,
                     help="skip product-space solves past this many states (default 20,000)")
+    ap.add_argument("--max-reply-entries", type=int, default=100_000_000,
+                    help="skip quotient solves whose best-response MDP has more transition entries (S m R; "
+                         "default 1e8, 0.8 GB)")
     ap.add_argument("--no-adp", action="store_true", help="leave out the K curve's ADP columns")
     ap.add_argument("--dqn", action="store_true", help="add minimax-DQN at --seconds to the K curve, K <= 4 (off: "
                     "600 s a case)")
@@ -298,7 +307,8 @@ def main() -> None:
         ap.error(f"--families: {bad[0]!r} is not one of {list(FAMILIES)}")
     res = {} if a.curve else exact_part()
     if not a.exact:
-        res["curve"] = curve_part(a.n, a.k_max, a.seed, a.max_product_states, families, not a.no_adp,
+        res["curve"] = curve_part(a.n, a.k_max, a.seed, a.max_product_states, a.max_reply_entries, families,
+                                  not a.no_adp,
                                   a.seconds if a.dqn else None)
         if a.png:
             plot_curve(res["curve"], a.png)

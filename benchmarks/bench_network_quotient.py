@@ -1,7 +1,7 @@
 """The exact solver on the symmetric quotient of identical links (game.symmetry=auto), against the
 product space (symmetry=off) where that runs (docs/networks.md, "The symmetric quotient").
 
-    python benchmarks/bench_network_quotient.py                  # K = 3 (both), 4, 8 (about 10 min)
+    python benchmarks/bench_network_quotient.py                  # K = 3 (both), 4, 8 (about 4 min)
     python benchmarks/bench_network_quotient.py --cases k5       # K = 5, N = 30 (about 1.5 min)
     python benchmarks/bench_network_quotient.py --out /tmp/q.json
 
