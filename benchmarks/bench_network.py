@@ -16,7 +16,8 @@ families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, id
 * the exact solve time on the product space (``symmetry=off``; "refused" past the exact solver's
   size, "skipped" past ``--max-product-states``) and on the quotient (``symmetry=auto``; "n/a"
   where no two links are alike; "skipped" where a best response's MDP would exceed
-  ``--max-reply-entries`` transition entries, as K = 8 with ``max_tx = 4`` does: 0.65e9), the
+  ``--max-reply-entries`` transition entries, as K = 7 and 8 with ``max_tx = 4`` do: 1.1e8 and
+  6.5e8), the
   value and the exact NashConv of the solved pair (the quotient's where it runs) with its time;
 * ADP (``solver=adp`` through ``python -m dosrl``): its time and NashConv, exact where it reports
   one, else its bounds (``nash_conv_lower``/``nash_conv_upper``); skipped with a note where
@@ -219,13 +220,13 @@ def curve_part(N: int, k_max: int, seed: int, max_product: int, max_reply: int, 
             a_s = (f"{a['solve_s']:.1f}" if a.get("solve_s") is not None else "-") if isinstance(a, dict) and \
                 "error" not in a else ("error" if isinstance(a, dict) else "-")
             d = r.get("minimax_dqn")
+            cols = (f"{exact['value']:.2f}", f"{exact['nash_conv']:.2g}", f"{exact['nash_conv_s']:.2f}") if exact \
+                else ("-", "-", "-")
             d_pct = _pct(d.get("nash_conv"), r["value"] or d.get("value")) if isinstance(d, dict) and "error" not in d \
                 else None
             print(f"{family:>14} {K:>2} {r['max_tx']:>2} {r['product_states']:>11,} {_secs(r['product']):>8} "
                   f"{r.get('quotient_states', '-'):>7} {_secs(r['quotient']):>8} "
-                  f"{(exact['value'] if exact else float('nan')):>10.2f} "
-                  f"{(exact['nash_conv'] if exact else float('nan')):>9.2g} "
-                  f"{(exact['nash_conv_s'] if exact else float('nan')):>6.2f} {a_s:>7} "
+                  f"{cols[0]:>10} {cols[1]:>9} {cols[2]:>6} {a_s:>7} "
                   f"{(f'{a_pct:.3g} ({how})' if a_pct is not None else '-'):>12} "
                   f"{(f'{d_pct:.3g}' if d_pct is not None else '-'):>9}", flush=True)
     return rows

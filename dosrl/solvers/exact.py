@@ -245,7 +245,8 @@ def _reduced_batches(game: QuotientNetworkGame) -> list:
         for items in by_shape.values():
             Mc, Ma, parts = zip(*items)
             batches.append((Mc, Ma, [mc.T @ game.action_cost @ ma for mc, ma in zip(Mc, Ma)],
-                            [np.einsum("ic,jd,ijr->cdr", mc, ma, game.outcome_probs) for mc, ma in zip(Mc, Ma)],
+                            [np.einsum("ic,jd,ijr->cdr", mc, ma, game.outcome_probs, optimize=True)
+                             for mc, ma in zip(Mc, Ma)],
                             parts))
         game._cache["reduced_batches"] = batches
     return game._cache["reduced_batches"]
