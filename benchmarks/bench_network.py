@@ -44,9 +44,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads OpenBLAS (see the docstring)
+
+import numpy as np  # noqa: E402
 
 if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
