@@ -16,10 +16,10 @@ import pytest
 import torch
 
 import dosrl
+from dosrl import matrix_game
 from dosrl.cli import network as cli_network
 from dosrl.config import build_model
 from dosrl.errors import ConfigError
-from dosrl import matrix_game
 from dosrl.network_quotient import QuotientNetworkGame, policy_at, quotient
 from dosrl.solvers.exact import quotient_stage, solve
 
