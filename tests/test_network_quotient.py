@@ -124,8 +124,11 @@ def test_a_product_game_with_symmetry_is_solved_on_the_quotient_and_expanded():
     assert abs(g.nash_conv(sol.controller, sol.attacker)["nash_conv"]) < 1e-9 * sol.value
 
 
-@pytest.mark.parametrize("overrides, groups", CASES[1:] + [(["game.plants=[null,null,null,null,null]",
-                                                           "game.N=4", "game.max_tx=2", "game.max_jam=2"], [[0, 1, 2, 3, 4]])])
+FIVE_LINKS = (["game.plants=[null,null,null,null,null]", "game.N=4", "game.max_tx=2", "game.max_jam=2"],
+              [[0, 1, 2, 3, 4]])
+
+
+@pytest.mark.parametrize("overrides, groups", [*CASES[1:], FIVE_LINKS])
 def test_stage_games_reduced_by_tied_actions_have_the_full_games_value_and_equilibria(overrides, groups):
     q, _ = pair_of(overrides)
     rng = np.random.default_rng(11)
