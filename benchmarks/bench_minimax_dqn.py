@@ -1,95 +1,186 @@
-"""Minimax-DQN against the exact solver and tabular Nash-Q (docs/results/minimax_dqn.md).
+"""Minimax-Q (solver=minimax_dqn, its default settings) on the table of docs/results/minimax_dqn.md,
+judged by the exact NashConv as a fraction of the exact value ``J~``.
 
-Targets: paper system, N = 50, lam_a in {0.4, 0.6}: NashConv <= 1% of the exact value; the
-large-N setting (system=integrator game=lossy game.N=5000): NashConv <= 2% within 10 minutes on
-2 CPU cores, with tabular Nash-Q under the same wall-clock budget shown to be worse. Prints
-env-steps/s and gradient-steps/s, and says which targets are missed.
+Parts (``--parts``, comma-separated):
 
-    python benchmarks/bench_minimax_dqn.py                          # docs/results/minimax_dqn.md's budgets (~25 min)
-    python benchmarks/bench_minimax_dqn.py --paper-s 60 --large-s 150   # shorter budgets
+* ``paper``: the paper's game, ``lam_a`` in {0.35, 0.4, 0.5, 0.6, 0.9}, seeds 0-5, the default
+  budget (``solver.time_limit`` of conf/solver/minimax_dqn.yaml); target <= 1% on every run;
+* ``family``: the held-out large-N family (benchmarks/large_n_family.py, seed 2026), 600 s;
+  target <= 2% on >= 6 of 8 and never worse at the end than at half the budget by > 1 point;
+* ``network``: K = 3, N = 30, max_tx = 1 and K = 4, N = 30, max_tx = 2, 600 s; target <= 3%;
+* ``hetero``: a seeded draw of heterogeneous K = 3 networks (5 games, N = 30), 600 s; target
+  <= 3% on >= 4 of 5.
+
+Every run prints its NashConv at ``--points`` evenly spaced training times (evaluation time is
+not counted). ``--out DIR`` writes ``DIR/minimax_dqn.json`` and ``DIR/minimax_dqn.png``
+(NashConv against training time, log scale); without it nothing is written.
+
+    python benchmarks/bench_minimax_dqn.py                                  # the whole table (hours)
+    python benchmarks/bench_minimax_dqn.py --parts paper --lam-a 0.35 --seeds 0-5 --budget 60
+    python benchmarks/bench_minimax_dqn.py --parts network --cases k3 --budget 300
+    python benchmarks/bench_minimax_dqn.py --parts family --games 0,3 --budget 300 --out /tmp/mdqn
+    python benchmarks/bench_minimax_dqn.py --parts paper --algorithm fitted   # the fitted algorithm
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 import warnings
+from pathlib import Path
 
+import numpy as np
 import torch
 
-from dosrl.config import build_model
-from dosrl.envs import SchedulingGameEnv
-from dosrl.evaluate import nash_conv
-from dosrl.solvers.exact import solve
-from dosrl.solvers.minimax_dqn import DQNSettings, MinimaxDQN
-from dosrl.solvers.nash_q import NashQ, NashQSettings
+if __package__ in (None, ""):  # run as a file: the repository on the path, for benchmarks.*
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._results import write_json  # noqa: E402
+from benchmarks.bench_large_n import default_settings  # noqa: E402
+from benchmarks.large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
+from dosrl.config import build_model  # noqa: E402
+from dosrl.envs import SchedulingGameEnv  # noqa: E402
+from dosrl.evaluate import nash_conv  # noqa: E402
+from dosrl.solvers.exact import solve  # noqa: E402
+from dosrl.solvers.minimax_dqn import MinimaxDQN  # noqa: E402
+
+PAPER_LAM_A = (0.35, 0.4, 0.5, 0.6, 0.9)
+NETWORKS = {"k3": (3, 30, 1), "k4": (4, 30, 2)}
+TARGETS = {"paper": 0.01, "family": 0.02, "network": 0.03, "hetero": 0.03}
+HETERO_SEED = 2027
 
 
-def game_of(overrides):
+def game_of(overrides: list[str]):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return build_model(overrides)[1]
+        return build_model(overrides, warn=False)[1]
 
 
-def run_for(learner, seconds: float, game, exact_value: float, policy, marks=(0.25, 0.5, 1.0)):
-    """Train for ``seconds`` of wall clock; the exact NashConv / J~ at the given fractions of it
-    (evaluation time excluded)."""
-    g0 = getattr(learner, "grad_steps", 0)
-    trained, rel = 0.0, []
-    for mark in marks:
+def network_overrides(K: int, N: int, max_tx: int) -> list[str]:
+    return ["game=network", "game.plants=[" + ",".join(["null"] * K) + "]", f"game.N={N}", f"game.max_tx={max_tx}"]
+
+
+def hetero_overrides(seed: int, count: int = 5, K: int = 3, N: int = 30) -> list[list[str]]:
+    """A seeded draw of K-link networks whose links differ: per-link ``lam``, ``lam_a``, ``c_s``
+    and ``c_a`` (the plant is the top-level system on every link)."""
+    rng = np.random.default_rng(seed)
+    games = []
+    for _ in range(count):
+        lam = rng.uniform(0.8, 0.98, K)
+        lam_a = lam * rng.uniform(0.2, 0.7, K)
+        c_s, c_a = rng.uniform(1000, 3000, K), rng.uniform(1000, 3000, K)
+        vec = lambda v: "[" + ",".join(f"{x:.4g}" for x in v) + "]"  # noqa: E731
+        games.append(network_overrides(K, N, 1) + [f"game.lam={vec(lam)}", f"game.lam_a={vec(lam_a)}",
+                                                   f"game.c_s={vec(c_s)}", f"game.c_a={vec(c_a)}"])
+    return games
+
+
+def run(game, value: float, budget: float, points: int, seed: int, changes: dict) -> tuple[list, list, int]:
+    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times."""
+    learner = MinimaxDQN(SchedulingGameEnv(game, seed=seed + 1), default_settings("minimax_dqn", seed, changes))
+    times, rel, trained = [], [], 0.0
+    for k in range(1, points + 1):
         t0 = time.perf_counter()
-        while trained + time.perf_counter() - t0 < mark * seconds:
+        while trained + time.perf_counter() - t0 < budget * k / points:
             learner.update()
         trained += time.perf_counter() - t0
-        x, y = policy(learner)
-        rel.append(nash_conv(game, x, y)["nash_conv"] / exact_value)
-    return rel, trained, learner.env_steps / trained, (getattr(learner, "grad_steps", 0) - g0) / trained
+        x, y = learner.policy()
+        times.append(trained)
+        rel.append(nash_conv(game, x, y)["nash_conv"] / value)
+    return times, rel, learner.env_steps
 
 
-def dqn_policy(learner):
-    _, x, y = learner.tables()
-    return x.numpy(), y.numpy()
+def seeds_of(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",")]
 
 
-def dqn_report(game, seconds, settings: DQNSettings, label: str, target: float) -> float:
-    ex = solve(game)
-    learner = MinimaxDQN(SchedulingGameEnv(game, seed=1), settings)
-    rel, dt, env_rate, grad_rate = run_for(learner, seconds, game, ex.value, dqn_policy)
-    trail = ", ".join(f"{r:.4f}" for r in rel)
-    print(f"  {label:22s} minimax-DQN NashConv/J~ at 1/4, 1/2, all of the budget: {trail} (target {target:.2f})"
-          f"{'' if rel[-1] <= target else '  <- missed'}; {learner.env_steps:.3g} env steps in {dt:.0f} s: "
-          f"{env_rate:.3g} env-steps/s, {grad_rate:.3g} grad-steps/s, {learner.target_updates} target updates")
-    return rel[-1]
+def cases(args) -> list[tuple[str, str, list[str] | object, float]]:
+    """``(part, label, game overrides or game, budget)`` of every case picked."""
+    out = []
+    parts = args.parts.split(",")
+    paper_budget = args.budget or float(default_settings_budget())
+    if "paper" in parts:
+        lams = PAPER_LAM_A if args.lam_a is None else [float(v) for v in args.lam_a.split(",")]
+        out += [("paper", f"lam_a={lam}", [f"game.lam_a={lam}"], paper_budget) for lam in lams]
+    if "family" in parts:
+        family = draw_family(HELD_OUT_SEED)
+        picked = range(len(family)) if args.games is None else [int(g) for g in args.games.split(",")]
+        out += [("family", f"family[{i}] N={family[i].N}", family[i].overrides(), args.budget or 600.0)
+                for i in picked]
+    if "network" in parts:
+        for name in (args.cases or "k3,k4").split(","):
+            K, N, tx = NETWORKS[name]
+            out.append(("network", f"K={K} N={N} max_tx={tx}", network_overrides(K, N, tx), args.budget or 600.0))
+    if "hetero" in parts:
+        out += [("hetero", f"hetero[{i}]", o, args.budget or 600.0)
+                for i, o in enumerate(hetero_overrides(args.hetero_seed))]
+    return out
+
+
+def default_settings_budget() -> float:
+    import yaml
+
+    from dosrl.config import conf_dir
+
+    return float(yaml.safe_load((conf_dir() / "solver" / "minimax_dqn.yaml").read_text())["time_limit"])
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in rows:
+        ax.plot(r["times"], [100 * v for v in r["nash_conv"]], marker=".", label=f"{r['case']} s{r['seed']}")
+    ax.set(xlabel="training time (s)", ylabel="NashConv / J~ (%)", yscale="log", title="minimax_dqn (defaults)")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--paper-s", type=float, default=120.0, help="wall-clock budget per paper-game run")
-    ap.add_argument("--large-s", type=float, default=600.0, help="wall-clock budget per learner at N = 5000")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--parts", default="paper,large", help="comma-separated: paper, large")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--parts", default="paper,family,network,hetero")
+    ap.add_argument("--lam-a", default=None, help="paper part: comma-separated lam_a (default: all five)")
+    ap.add_argument("--seeds", default="0-5", help="learner seeds of the paper part (e.g. 0-5 or 0,3); others: 0")
+    ap.add_argument("--games", default=None, help="family part: comma-separated indices (default: all 8)")
+    ap.add_argument("--cases", default=None, help="network part: k3, k4 (default: both)")
+    ap.add_argument("--hetero-seed", type=int, default=HETERO_SEED)
+    ap.add_argument("--budget", type=float, default=None, help="seconds per run (default: the part's)")
+    ap.add_argument("--points", type=int, default=4)
+    ap.add_argument("--algorithm", default=None, help="solver.algorithm (default: the YAML's)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (1 on a machine shared with others)")
+    ap.add_argument("--out", default=None, help="folder for minimax_dqn.json and minimax_dqn.png")
     args = ap.parse_args()
-    torch.set_num_threads(2)
-    long = dict(steps=10**12, seed=args.seed)  # the wall-clock budget decides
-    parts = args.parts.split(",")
-    if "paper" in parts:
-        print(f"paper system, N = 50 ({args.paper_s:.0f} s each):")
-        for lam in (0.4, 0.6):
-            dqn_report(game_of([f"game.lam_a={lam}"]), args.paper_s, DQNSettings(**long), f"lam_a = {lam}", 0.01)
-    if "large" not in parts:
-        return
-    print(f"large N: system=integrator game=lossy game.N=5000 ({args.large_s:.0f} s per learner):")
-    g = game_of(["system=integrator", "game=lossy", "game.N=5000"])
-    ex = solve(g)
-    dqn_report(g, args.large_s, DQNSettings(**long), "N = 5000", 0.02)
-    # the online algorithm, against which docs/results/minimax_dqn.md's comparison was measured (the default for this
-    # objective, variance_reduced, is measured on the large-N family: bench_large_n.py)
-    nq = NashQ(SchedulingGameEnv(g, seed=1), NashQSettings(algorithm="online", steps=10**12, eps_decay_steps=10**9,
-                                                            reset_prob=0.1, seed=args.seed))
-    rel, dt, env_rate, _ = run_for(nq, args.large_s, g, ex.value, lambda q: (q.x.numpy(), q.y.numpy()))
-    trail = ", ".join(f"{r:.4f}" for r in rel)
-    print(f"  {'N = 5000':22s} tabular Nash-Q NashConv/J~ at 1/4, 1/2, all of the budget: {trail}; "
-          f"{nq.env_steps:.3g} env steps in {dt:.0f} s ({env_rate:.3g} env-steps/s)")
+    torch.set_num_threads(args.threads)
+    changes = {} if args.algorithm is None else {"algorithm": args.algorithm}
+    rows = []
+    for part, label, overrides, budget in cases(args):
+        game = game_of(overrides)
+        value = solve(game).value
+        for seed in (seeds_of(args.seeds) if part == "paper" else [0]):
+            times, rel, steps = run(game, value, budget, args.points, seed, changes)
+            hit = rel[-1] <= TARGETS[part]
+            trail = ", ".join(f"{100 * v:.3f}%" for v in rel)
+            print(f"{part:8s} {label:28s} seed {seed}: NashConv/J~ at {', '.join(f'{t:.0f}' for t in times)} s: "
+                  f"{trail} (target {100 * TARGETS[part]:.0f}%){'' if hit else '  <- missed'}; {steps:.3g} env steps",
+                  flush=True)
+            rows.append({"part": part, "case": label, "seed": seed, "budget_s": budget, "times": times,
+                         "nash_conv": rel, "env_steps": steps, "met": hit})
+    for part in dict.fromkeys(r["part"] for r in rows):
+        mine = [r for r in rows if r["part"] == part]
+        print(f"{part}: {sum(r['met'] for r in mine)} of {len(mine)} at or below {100 * TARGETS[part]:.0f}%")
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "minimax_dqn.json", {"rows": rows, "args": vars(args)})
+        plot(rows, out / "minimax_dqn.png")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ import math
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -15,12 +16,12 @@ from dosrl.envs import SchedulingGameEnv
 from dosrl.errors import ConfigError
 from dosrl.evaluate import nash_conv
 from dosrl.game import make_game
-from dosrl.solvers.exact import solve_stationary
+from dosrl.solvers.exact import solve, solve_stationary
 from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN, features
 
 from .test_cli import run_dosrl
 
-SMALL = dict(steps=1_500_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048, buffer_size=1_000_000, seed=0)
+SMALL = dict(algorithm="fitted", steps=1_500_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048, buffer_size=1_000_000, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +72,8 @@ def test_stage_matrix_of_the_network(easy_game):
 def _hand_made_learner(game, trace_lambda):
     """A learner whose buffer holds 5 hand-made steps of 2 environments in a 4-row ring (the first
     row overwritten) and whose target tables are set by hand."""
-    s = DQNSettings(n_envs=2, buffer_size=8, batch_size=4, trace_lambda=trace_lambda, warmup_steps=10**9, seed=0)
+    s = DQNSettings(algorithm="fitted", n_envs=2, buffer_size=8, batch_size=4, trace_lambda=trace_lambda,
+                    warmup_steps=10**9, seed=0)
     learner = MinimaxDQN(SchedulingGameEnv(game), s)
     g = torch.Generator().manual_seed(3)
     N = game.N
@@ -209,7 +211,8 @@ def test_bad_settings_are_refused(kw, field):
 
 @pytest.mark.slow
 def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
-    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.steps=300000",
+    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "solver.algorithm=fitted", "game.N=12", "game.lam_a=0.6",
+                     "solver.steps=300000",
                      "solver.n_envs=1024", "solver.batch_size=2048", "solver.buffer_size=100000",
                      "solver.eval_every=150000", "solver.progress=false")
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -227,7 +230,8 @@ def test_cli_minimax_dqn_runs_and_evaluates(tmp_path):
     # the estimate in the summary is the returned (averaged) network's; a resume with another
     # architecture or another number of environments is refused with one line
     assert summary["stopped"] == "steps" and summary["learned_estimate"] is not None
-    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.steps=400000",
+    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "solver.algorithm=fitted", "game.N=12", "game.lam_a=0.6",
+                     "solver.steps=400000",
                      "solver.buffer_size=100000", "solver.hidden=32", "solver.n_envs=512",
                      f"solver.resume={summary['checkpoint']}", run="refused")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
@@ -240,7 +244,7 @@ def test_default_checkpoint_is_small_and_its_resume_warns_once(tmp_path):
     """The default checkpoint holds no replay buffer (at the default buffer_size of 4M
     transitions the buffer alone is ~270 MB); resuming from it refills the buffer, says so once
     and trains on."""
-    args = ("solver=minimax_dqn", "game.N=12", "game.lam_a=0.6", "solver.warmup_steps=20480", "solver.eval_every=30720",
+    args = ("solver=minimax_dqn", "solver.algorithm=fitted", "game.N=12", "game.lam_a=0.6", "solver.warmup_steps=20480", "solver.eval_every=30720",
             "solver.progress=false")
     proc = run_dosrl(tmp_path, *args, "solver.steps=61440")
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -286,3 +290,203 @@ def test_gradient_steps_fit_given_cell_targets(easy_game):
     assert learner.grad_steps == 1501 and last < 0.01 * first
     err = (learner.matrices().reshape(N, -1) - target).abs().max()
     assert float(err) < 0.05 * float(target.abs().max())
+
+
+# -- the factored algorithm (solver.algorithm = factored, the default) ---------------------------
+
+FACTORED = dict(n_envs=256, solve_every=20_000, seed=0)
+
+
+class ToySampler:
+    """A sampler of no dosrl game: two holding times 0..N-1, two actions each, a known arrival
+    probability per joint action and cost ``a(i, j) + t'^2``. It records every transition it
+    hands out, so a test can check what the learner saw."""
+
+    def __init__(self, N=6, seed=0):
+        self.n_states, self.state_shape, self.n_controller, self.n_attacker = N, (N,), 2, 2
+        self.N = N
+        self.p = torch.tensor([0.0, 0.0, 0.9, 0.4], dtype=torch.float64)
+        self.a = torch.tensor([0.0, -5.0, 7.0, 2.0], dtype=torch.float64)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.seen = []
+
+    def masks(self):
+        return tuple(torch.ones(1, 2, dtype=torch.bool).expand(self.N, 2) for _ in range(2))
+
+    def step(self, tau, a_c, a_a):
+        cell = a_c * 2 + a_a
+        arrived = torch.rand(tau.shape, generator=self.gen, dtype=torch.float64) < self.p[cell]
+        tau_next = torch.where(arrived, 0, (tau + 1).clamp(max=self.N - 1))
+        cost = self.a[cell] + tau_next.double() ** 2
+        self.seen.append((tau.clone(), cell.clone(), tau_next.clone(), cost.clone()))
+        return tau_next, cost, a_c, a_a
+
+    def rng_state(self):
+        return self.gen.get_state()
+
+    def set_rng_state(self, state):
+        self.gen.set_state(state)
+
+
+class ToyEnv:
+    """An environment that offers its sampler and nothing else."""
+
+    def __init__(self, sampler):
+        self._sampler = sampler
+
+    def transition_sampler(self):
+        return self._sampler
+
+
+def test_factored_is_the_default_and_fitted_stays_a_variant(easy_game):
+    from dosrl.solvers.minimax_dqn import FittedMinimaxDQN
+    from dosrl.solvers.minimax_dqn_factored import FactoredMinimaxQ
+
+    assert DQNSettings().algorithm == "factored"
+    assert isinstance(MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**FACTORED)), FactoredMinimaxQ)
+    assert isinstance(MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL)), FittedMinimaxDQN)
+
+
+def test_the_model_is_estimated_from_the_observed_transitions_only():
+    """Every count and cost sum of the two models (estimate and held-out) is a tally of the
+    transitions the sampler handed out, each in exactly one of them; the learner is built from an
+    environment that offers nothing but its sampler."""
+    sampler = ToySampler()
+    learner = MinimaxDQN(ToyEnv(sampler), DQNSettings(**{**FACTORED, "solve_every": 10**9}))
+    for _ in range(40):
+        learner.update()
+    tau, cell, nxt, cost = (torch.cat(t) for t in zip(*sampler.seen))
+    both = learner.model.counts + learner.held_out.counts
+    expected = torch.zeros(4, 2, dtype=torch.float64)
+    expected.index_put_((cell, (nxt == 0).long()), torch.ones_like(cost), accumulate=True)
+    torch.testing.assert_close(both, expected)
+    total = learner.model.s_cell + learner.held_out.s_cell
+    torch.testing.assert_close(total, torch.zeros(4, dtype=torch.float64).index_add_(0, cell, cost))
+    assert learner.model.samples + learner.held_out.samples == cost.numel() == learner.env_steps
+    assert 0.05 < learner.held_out.samples / cost.numel() < 0.15  # solver.holdout = 0.1
+    # the estimate: the sampler's own law and costs (up to the gauge a + c, g - c)
+    _, q = learner.model.arrival_law()
+    assert (q[:, 1] - sampler.p).abs().max() < 0.02
+    a, g = learner.model.costs()
+    t = torch.arange(sampler.N, dtype=torch.float64)
+    pred = a[:, None] + g[0][None, :]
+    torch.testing.assert_close(pred, sampler.a[:, None] + t[None, :] ** 2, rtol=0, atol=1e-6)
+
+
+def test_a_sampler_outside_the_factored_form_is_refused():
+    sampler = ToySampler()
+    real = sampler.step
+    sampler.step = lambda tau, a_c, a_a: (lambda out: ((out[0] + 2).clamp(max=5), *out[1:]))(real(tau, a_c, a_a))
+    learner = MinimaxDQN(ToyEnv(sampler), DQNSettings(**FACTORED))
+    with pytest.raises(ValueError, match="factored form"):
+        learner.update()
+
+
+def _factored_run(game, steps, seed=0, env_seed=1):
+    learner = MinimaxDQN(SchedulingGameEnv(game, seed=env_seed), DQNSettings(**{**FACTORED, "seed": seed}))
+    while learner.env_steps < steps:
+        learner.update()
+    return learner
+
+
+def test_factored_learns_an_easy_game_and_a_fixed_seed_reproduces(easy_game):
+    a, b = _factored_run(easy_game, 200_000), _factored_run(easy_game, 200_000)
+    x, y = a.policy()
+    exact = solve_stationary(easy_game).value
+    assert nash_conv(easy_game, x, y)["nash_conv"] <= 0.01 * exact
+    assert a.value_estimate == pytest.approx(exact, rel=0.02)
+    xb, yb = b.policy()
+    assert (x == xb).all() and (y == yb).all() and a.value_estimate == b.value_estimate
+    assert a.target_updates == b.target_updates == 10
+    c = _factored_run(easy_game, 200_000, seed=1)
+    assert not torch.equal(c.model.counts, a.model.counts)  # another seed, other samples
+
+
+def test_the_best_pair_rule_uses_no_exact_quantity(easy_game, monkeypatch):
+    """With every exact judge and solver made to fail, the learner still keeps the iterate with
+    the smaller held-out residual, and the returned pair is that iterate's."""
+    import dosrl.evaluate
+    import dosrl.solvers.exact
+    import dosrl.stochastic_game
+
+    learner = _factored_run(easy_game, 100_000)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the best-pair rule called an exact quantity")
+
+    for mod, name in [(dosrl.solvers.exact, "solve"), (dosrl.solvers.exact, "solve_stationary"),
+                      (dosrl.evaluate, "nash_conv"), (dosrl.stochastic_game, "solve")]:
+        monkeypatch.setattr(mod, name, refuse)
+    learner.refresh()
+    good = [t.clone() for t in learner.best_tables]
+    x_good, y_good = learner.policy()
+    # the kept iterate is the one of smaller held-out residual, the current or the one kept before
+    assert learner.best_residual == learner.held_out_residual(good) <= learner.held_out_residual(learner.value.tables)
+    # a worse iterate: the kept one stays, and so does its pair
+    learner.value.tables = [t + 50.0 * torch.arange(t.numel(), dtype=torch.float64) ** 1.5 for t in good]
+    learner.x, learner.y = torch.full_like(learner.x, 0.5), torch.full_like(learner.y, 0.5)
+    worse = learner.held_out_residual(learner.value.tables)
+    assert worse > learner.held_out_residual(good)
+    learner._choose_best()
+    assert all(torch.equal(t, u) for t, u in zip(learner.best_tables, good))
+    x, y = learner.policy()
+    assert abs(x - x_good).max() < 1e-9 and abs(y - y_good).max() < 1e-9
+
+
+def test_factored_checkpoint_round_trip(easy_game):
+    full = _factored_run(easy_game, 120_000)
+    half = _factored_run(easy_game, 60_000)
+    c = MinimaxDQN(SchedulingGameEnv(easy_game, seed=7), DQNSettings(**FACTORED))
+    c.load_state_dict(half.state_dict())
+    while c.env_steps < 120_000:
+        c.update()
+    (xa, ya), (xc, yc) = full.policy(), c.policy()
+    assert (xa == xc).all() and (ya == yc).all() and full.value_estimate == c.value_estimate
+    fitted = MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**SMALL))
+    with pytest.raises(ValueError, match="solver.algorithm = factored, not fitted"):
+        fitted.load_state_dict(half.state_dict())
+
+
+def test_an_old_fitted_checkpoint_resumes_with_algorithm_fitted():
+    from dosrl.solvers.minimax_dqn import FACTORED_KEYS
+
+    saved = {k: v for k, v in DQNSettings(algorithm="fitted").as_dict().items() if k not in FACTORED_KEYS}
+    assert DQNSettings(algorithm="fitted").resume_conflicts(saved) == []
+    assert DQNSettings().resume_conflicts(saved) == sorted(FACTORED_KEYS)  # factored: not that run
+
+
+def test_factored_on_a_network_learns_per_pair_and_refuses_a_too_large_one():
+    from dosrl.config import build_model
+
+    g = build_model(["game=network", "game.plants=[null,null,null]", "game.N=5"], warn=False)[1]
+    learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), DQNSettings(**{**FACTORED, "solve_every": 30_000}))
+    assert len(learner.value.tables) == 3 and not learner.value.exact  # the three pairs of links
+    while learner.env_steps < 90_000:
+        learner.update()
+    x, y = learner.policy()
+    assert x.shape == (125, g.n_controller) and np.allclose(x.sum(1), 1.0)
+    assert nash_conv(g, x, y)["nash_conv"] <= 0.05 * solve(g).value
+    big = build_model(["game=network", "system=integrator", "game.plants=[null,null,null]", "game.N=2000"],
+                      warn=False)[1]
+    with pytest.raises(ConfigError, match=r"8,000,000,000 states x 4 x 4 actions \(K = 3 links\).*GiB"):
+        MinimaxDQN(SchedulingGameEnv(big), DQNSettings())
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(algorithm="neural"), "solver.algorithm"), (dict(solve_every=0), "solver.solve_every"),
+    (dict(sweeps=0), "solver.sweeps"), (dict(tolerance=0.0), "solver.tolerance"),
+    (dict(backfit_cycles=0), "solver.backfit_cycles"), (dict(holdout=0.0), "solver.holdout"),
+    (dict(holdout=1.0), "solver.holdout"), (dict(uniform_weight=0.0), "solver.uniform_weight"),
+    (dict(uniform_weight=1.5), "solver.uniform_weight"),
+])
+def test_bad_factored_settings_are_refused(kw, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")) as err:
+        DQNSettings(**kw).validate()
+    assert len(str(err.value).splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_cli_refuses_a_bad_factored_key_with_one_line(tmp_path):
+    proc = run_dosrl(tmp_path, "solver=minimax_dqn", "solver.holdout=2", run="bad")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "solver.holdout" in proc.stderr

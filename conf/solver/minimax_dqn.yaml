@@ -1,7 +1,10 @@
-# Neural minimax-Q (minimax-DQN): fitted minimax-Q iteration with Retrace(lambda) targets, built
-# from TorchRL parts. See docs/learners/minimax_dqn.md.
+# Minimax-Q for large games and networks. algorithm: factored (default) estimates the factored law
+# from the observed transitions and fits an additive pairwise value class to exact expected targets;
+# fitted is neural fitted minimax-Q iteration with Retrace(lambda) targets (TorchRL parts), whose
+# settings are n_envs .. level_fraction. See docs/learners/minimax_dqn.md.
 name: minimax_dqn
-variant: null           # null: game.objective | average (RVI) | discounted (relative form, eta) | double (online picks, target scores)
+algorithm: factored     # factored | fitted
+variant: null           # null: game.objective | average (RVI) | discounted (relative form, eta) | double (online picks, target scores; factored: as average)
 eta: null               # must be null or game.eta: the learned pair is judged under game.eta
 steps: null             # env steps (all parallel environments); null: until solver.time_limit if one is set, else 8e6
 n_envs: 1024
@@ -26,6 +29,12 @@ warmup_steps: 100000
 grad_clip: 10.0
 policy_average: 0.1     # Polyak rate, per target update, of the Q whose stage equilibria are the policy
 level_fraction: 0.0     # opt-in (0: off; 0.125 in the large-N benchmark): share of the environments that play the pair unexplored and unrestarted, measuring the average-cost level
+solve_every: 200000     # factored: env steps between refreshes (model estimate, value sweeps, best-pair choice)
+sweeps: 3000            # factored: at most this many projected value-iteration sweeps per refresh ...
+tolerance: 1.0e-8       # factored: ... stopping once a sweep moves V by a span <= tolerance * |rho|
+backfit_cycles: 4       # factored: backfitting cycles per sweep of the pairwise value class (K >= 3 links)
+holdout: 0.1            # factored: share of the transitions kept out of the model, for the held-out Bellman residual
+uniform_weight: 0.1     # factored: uniform share of the fit's weights; the rest is the pair's stationary law
 seed: 0
 eval_every: 1000000     # env steps between exact NashConv evaluations
 eval_every_s: 5         # seconds between evaluations too, whatever the steps (> 0; TensorBoard)

@@ -1,6 +1,12 @@
-"""Neural minimax-Q (minimax-DQN) for long truncations of G^N, built from TorchRL parts.
+"""Minimax-Q for long truncations of G^N and for networks (``solver=minimax_dqn``).
 
-One network maps features of the holding time to the whole ``m x n`` stage matrix
+``solver.algorithm`` picks the learner: ``factored`` (the default,
+:class:`~dosrl.solvers.minimax_dqn_factored.FactoredMinimaxQ`: a factored model estimated from
+the observed transitions, exact expected targets, an additive pairwise value class fitted where
+the pair goes, the best pair kept by a held-out Bellman residual) or ``fitted``
+(:class:`FittedMinimaxDQN`, below); :func:`MinimaxDQN` builds the one it names.
+
+The fitted algorithm: one network maps features of the holding time to the whole ``m x n`` stage matrix
 ``Q(tau, ., .)``, learned by fitted minimax-Q iteration (Minimax-DQN, Fan et al. 2020) from
 batched steps of :class:`~dosrl.envs.SchedulingGameEnv`'s model-free sampler alone: a target
 network frozen for ``target_every`` gradient steps (``HardUpdate``) with its stage games solved
@@ -38,10 +44,16 @@ from .learning import (
     sample_actions,
 )
 from .level import OnPolicyLevel
+from .minimax_dqn_factored import FactoredMinimaxQ
 
-__all__ = ["DQNSettings", "MinimaxDQN", "MinimaxQLoss", "StateCoding", "features", "retrace_returns"]
+__all__ = ["DQNSettings", "MinimaxDQN", "FittedMinimaxDQN", "MinimaxQLoss", "StateCoding", "features",
+           "retrace_returns", "ALGORITHMS", "FACTORED_KEYS"]
 
 VARIANTS = ("average", "discounted", "double")
+ALGORITHMS = ("factored", "fitted")
+# the keys of the factored algorithm, which a checkpoint of the fitted one (saved before they
+# existed) does not hold
+FACTORED_KEYS = ("algorithm", "solve_every", "sweeps", "tolerance", "backfit_cycles", "holdout", "uniform_weight")
 REGRESSIONS = ("cells", "minibatch")
 # the stage matrices at every state (target, online, averaged: float64) and the stage solver's
 # working set, recomputed at every target update
@@ -58,6 +70,7 @@ class DQNSettings(LearnerSettings):
     (a test keeps the two equal)."""
 
     variant: str = "average"
+    algorithm: str = "factored"  # factored: model estimate, exact targets, pairwise class | fitted: the network below
     eta: float = 1.0 - 1e-8
     steps: int = 8_000_000  # env steps (all parallel environments)
     n_envs: int = 1024
@@ -83,10 +96,30 @@ class DQNSettings(LearnerSettings):
     policy_average: float = 0.1  # Polyak rate, per target update, of the Q whose equilibria are the policy
     # share of the environments that measure the average-cost level (average, double); 0: off
     level_fraction: float = 0.0
+    # the factored algorithm's own keys
+    solve_every: int = 200_000  # env steps between refreshes (model estimate, sweeps, best-pair choice)
+    sweeps: int = 3000  # at most this many projected value-iteration sweeps per refresh ...
+    tolerance: float = 1e-8  # ... stopping once a sweep moves V by a span <= tolerance * |rho|
+    backfit_cycles: int = 4  # backfitting cycles per sweep (the pairwise class, K >= 3)
+    holdout: float = 0.1  # share of the transitions kept out of the model, for the best-pair rule
+    uniform_weight: float = 0.1  # uniform share of the fit's weights; the rest: the pair's stationary law
     seed: int = 0
+
+    def resume_conflicts(self, saved: dict) -> list[str]:
+        """As for every learner, but a fitted run saved before the factored keys existed may resume
+        with ``solver.algorithm = fitted`` (the keys it lacks do not change what fitted computes)."""
+        if "algorithm" not in saved and self.algorithm == "fitted":
+            saved = {**saved, **{k: getattr(self, k) for k in FACTORED_KEYS}}
+        return super().resume_conflicts(saved)
 
     def validate(self) -> DQNSettings:
         checks.choice("solver.variant", self.variant, VARIANTS)
+        checks.choice("solver.algorithm", self.algorithm, ALGORITHMS)
+        for name in ("solve_every", "sweeps", "backfit_cycles"):
+            setattr(self, name, checks.integer(f"solver.{name}", getattr(self, name)))
+        self.tolerance = checks.number("solver.tolerance", self.tolerance, 0.0, low_open=True)
+        self.holdout = checks.number("solver.holdout", self.holdout, 0.0, 1.0, low_open=True, high_open=True)
+        self.uniform_weight = checks.number("solver.uniform_weight", self.uniform_weight, 0.0, 1.0, low_open=True)
         checks.choice("solver.regression", self.regression, REGRESSIONS)
         if self.variant == "discounted":
             self.eta = checks.number("solver.eta", self.eta, 0.0, 1.0, low_open=True, high_open=True)
@@ -256,8 +289,20 @@ class MinimaxQLoss(LossModule):
         return TensorDict({"loss": loss}, batch_size=[])
 
 
-class MinimaxDQN(SamplingLearner):
-    """The learner, built from the environment alone (its model-free transition sampler)."""
+def MinimaxDQN(env, settings: DQNSettings, device="cpu"):
+    """The minimax-Q learner ``settings.algorithm`` names, built from the environment alone:
+    :class:`~dosrl.solvers.minimax_dqn_factored.FactoredMinimaxQ` or :class:`FittedMinimaxDQN`. A
+    factory, spelt as the learner it stands for."""
+    s = settings.validate()
+    if s.algorithm == "factored":
+        return FactoredMinimaxQ(env, s, device, lambda shape, dev: StateCoding(shape, s.fourier, dev, s.fourier_linear))
+    return FittedMinimaxDQN(env, settings, device)
+
+
+class FittedMinimaxDQN(SamplingLearner):
+    """The fitted algorithm, built from the environment alone (its model-free transition sampler)."""
+
+    algorithm = "fitted"
 
     def __init__(self, env, settings: DQNSettings, device="cpu"):
         N, m, n = self._setup(env, settings, device)
@@ -509,6 +554,9 @@ class MinimaxDQN(SamplingLearner):
         }
 
     def load_state_dict(self, state: dict) -> None:
+        if state.get("algorithm", "fitted") != self.algorithm:
+            raise ValueError(f"this minimax-DQN state was learned by solver.algorithm = {state['algorithm']}, "
+                             f"not {self.algorithm}")
         self.restore_common_state(state, "minimax-DQN")
         own = self.loss.state_dict(keep_vars=True)
         if set(own) != set(state["loss_module"]):
