@@ -164,7 +164,11 @@ def main() -> None:
     rows = []
     for part, label, overrides, budget in cases(args):
         game = game_of(overrides)
-        value = solve(game).value
+        value = solve(game).value  # a network's on its symmetric quotient where it has one: the game's value
+        if part in ("network", "hetero"):
+            # the pair is judged on the product space, where the learner's pair lives (the
+            # quotient's NashConv of a product pair takes minutes at K = 3, N = 30)
+            game = game_of([*overrides, "game.symmetry=off"])
         for seed in (seeds_of(args.seeds) if part == "paper" else [0]):
             times, rel, steps = run(game, value, budget, args.points, seed, changes)
             hit = rel[-1] <= TARGETS[part]

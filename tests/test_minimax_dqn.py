@@ -490,3 +490,27 @@ def test_cli_refuses_a_bad_factored_key_with_one_line(tmp_path):
     proc = run_dosrl(tmp_path, "solver=minimax_dqn", "solver.holdout=2", run="bad")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and "solver.holdout" in proc.stderr
+
+
+def test_the_factored_learner_is_under_the_learners_import_contract():
+    """pyproject.toml's contract "The learners never see the game" names the module, and the module
+    imports none of the modules it forbids (lint-imports checks the same, transitively)."""
+    import ast
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    contracts = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    learners = next(c for c in contracts if c["name"].startswith("The learners never see the game"))
+    assert "dosrl.solvers.minimax_dqn_factored" in learners["source_modules"]
+    tree = ast.parse((root / "dosrl" / "solvers" / "minimax_dqn_factored.py").read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            base = "dosrl.solvers" if node.level == 1 else "dosrl" if node.level == 2 else ""
+            mod = ".".join(p for p in (base, node.module) if p)
+            imported |= {mod} | {f"{mod}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            imported |= {a.name for a in node.names}
+    for forbidden in learners["forbidden_modules"]:
+        assert not any(m == forbidden or m.startswith(forbidden + ".") for m in imported), forbidden
+    assert "dosrl.matrix_game" in imported  # the check reads the module's imports at all
