@@ -21,7 +21,8 @@ from dosrl.solvers.minimax_dqn import RHO_PRIOR, DQNSettings, MinimaxDQN, featur
 
 from .test_cli import run_dosrl
 
-SMALL = dict(algorithm="fitted", steps=1_500_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048, buffer_size=1_000_000, seed=0)
+SMALL = dict(algorithm="fitted", steps=1_500_000, eps_decay_steps=700_000, n_envs=1024, batch_size=2048,
+             buffer_size=1_000_000, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -244,7 +245,8 @@ def test_default_checkpoint_is_small_and_its_resume_warns_once(tmp_path):
     """The default checkpoint holds no replay buffer (at the default buffer_size of 4M
     transitions the buffer alone is ~270 MB); resuming from it refills the buffer, says so once
     and trains on."""
-    args = ("solver=minimax_dqn", "solver.algorithm=fitted", "game.N=12", "game.lam_a=0.6", "solver.warmup_steps=20480", "solver.eval_every=30720",
+    args = ("solver=minimax_dqn", "solver.algorithm=fitted", "game.N=12", "game.lam_a=0.6",
+            "solver.warmup_steps=20480", "solver.eval_every=30720",
             "solver.progress=false")
     proc = run_dosrl(tmp_path, *args, "solver.steps=61440")
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -496,6 +498,7 @@ def test_the_factored_learner_is_under_the_learners_import_contract():
     """pyproject.toml's contract "The learners never see the game" names the module, and the module
     imports none of the modules it forbids (lint-imports checks the same, transitively)."""
     import ast
+
     import tomllib
 
     root = Path(__file__).resolve().parents[1]
