@@ -517,3 +517,16 @@ def test_the_factored_learner_is_under_the_learners_import_contract():
     for forbidden in learners["forbidden_modules"]:
         assert not any(m == forbidden or m.startswith(forbidden + ".") for m in imported), forbidden
     assert "dosrl.matrix_game" in imported  # the check reads the module's imports at all
+
+
+def test_a_run_shorter_than_solve_every_still_returns_a_solved_pair(easy_game):
+    # fewer env steps than one refresh: the pair handed back is solved on what was observed,
+    # not the initial pair with a NaN estimate
+    learner = MinimaxDQN(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**{**FACTORED, "solve_every": 10**9}))
+    while learner.env_steps < 100_000:
+        learner.update()
+    assert learner.target_updates == 0
+    x, y = learner.policy()
+    assert learner.target_updates == 1 and math.isfinite(learner.value_estimate)
+    exact = solve_stationary(easy_game).value
+    assert nash_conv(easy_game, x, y)["nash_conv"] <= 0.05 * exact

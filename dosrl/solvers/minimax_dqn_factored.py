@@ -328,6 +328,10 @@ class FactoredMinimaxQ(SamplingLearner):
         return getattr(self, "_returned", (self.x, self.y))
 
     def policy(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.target_updates == 0 and self.model.samples > 0:
+            # a run shorter than solve_every has no solved iterate yet: solve once on what it saw
+            # (else it would return its initial pair and a NaN estimate)
+            self.refresh()
         x, y = self.returned_pair()
         return x.cpu().numpy().copy(), y.cpu().numpy().copy()
 
