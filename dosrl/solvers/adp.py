@@ -1,0 +1,817 @@
+"""Approximate dynamic programming on a network game's own model (``solver=adp``, docs/adp.md).
+
+A planner beside the exact solver: it reads the game's per-link arrays (``lam``, ``lam_a``,
+``c_s``, ``c_a``, ``state_costs``, the caps and :meth:`~dosrl.network.NetworkGame.link_groups`)
+and never the enumerated ``2^K`` action lists or arrival sets, except where a small game allows.
+
+* **Value class** (:class:`ValueTables`): ``h(tau) = sum_k v_{g(k)}(tau_k) + sum_{k<l}
+  w_{g(k) g(l)}(tau_k, tau_l)``, tables shared within groups of identical links (one pair table
+  per unordered pair of groups, symmetric within a group). The fit is linear in the tables:
+  weighted least squares with a ridge towards the previous tables.
+* **Bellman targets** are exact expectations over the independent arrivals: a link's term
+  ``E g_k(tau_k') = g_k(tau_k^+) - p_k (g_k(tau_k^+) - g_k(0))``, a pair's the four outcomes of
+  two independent links. The stage game at ``tau`` is then ``Q(p) = C0 + sum_k alpha_k p_k +
+  sum_{k<l} beta_kl p_k p_l`` in the links' arrival probabilities ``p_k``.
+* **Stage games.** Additive ``h`` (``beta = 0``): bilinear in the marginals ``x_k = P(k in T)``,
+  ``y_k = P(k in J)`` over ``{0 <= x <= 1, sum x <= max_tx}`` and ``{0 <= y <= 1, sum y <=
+  max_jam}``, solved as one LP of size ``O(K)`` per state (:func:`compact_stage`, the inner max
+  dualised; the jammer's marginals are its dual), batched block-diagonally through HiGHS, and
+  realised exactly by systematic sampling (:func:`systematic_distribution`). Pairwise ``h``:
+  the matrix game over the game's subset lists (:func:`enumerated_stage`), refused with its size
+  where those lists are too long.
+* **Average cost** by relative value iteration (the target at the all-zero state subtracted, its
+  level the gain estimate); discounted directly.
+* **States** from the current pair's occupation (persistent chains simulated a few steps per
+  iteration, the stage games they visit solved on the way) plus a uniform exploration share.
+* **Warm start** from the price decomposition (:func:`price_decomposition`).
+* **Exploitability**: exact NashConv on the product space or the quotient where it fits;
+  Odoni's bounds (:func:`odoni_upper_bound`) there; beyond, :func:`adp_best_response` gives a
+  best response by the same machinery (a lower bound once its value is estimated).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.optimize import linprog
+
+from .. import checks, matrix_game
+from ..errors import ConfigError
+from ..game import SchedulingGame
+from ..network import NetworkGame
+from ..network_quotient import MAX_QUOTIENT_STATES, quotient
+from .exact import solve_stationary
+
+__all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
+           "solve_adp", "adp_best_response", "compact_stage", "enumerated_stage", "systematic_distribution",
+           "price_decomposition", "odoni_upper_bound", "random_network_config", "MAX_PARAMETERS",
+           "MAX_STAGE_CELLS", "MAX_EXACT_ROWS"]
+
+# the tables' size past which the fit is refused (its normal matrix or LSQR's arrays)
+MAX_PARAMETERS = 2_000_000
+# a pairwise stage game enumerates the subset lists: at most this many m x n cells per state
+MAX_STAGE_CELLS = 20_000
+# policy rows on every enumerable state (product or quotient): at most this many S (m + n) cells
+MAX_EXACT_ROWS = 40_000_000
+LP_CHUNK = 256  # states per block-diagonal HiGHS call
+
+
+@dataclass(frozen=True)
+class ADPSettings:
+    """``conf/solver/adp.yaml``: see docs/adp.md for each key."""
+
+    iterations: int = 40
+    samples: int = 5000  # states whose targets are computed per iteration
+    steps: int = 5  # simulated steps per chain per iteration (occupation samples)
+    exploration: float = 0.2  # the uniform share of the samples
+    ridge: float = 1e-6  # towards the previous tables, relative to the (unit) total weight
+    step_size: float = 0.5  # tables <- (1 - a) old + a fitted
+    pairwise: bool = True
+    relative_weights: bool = True  # weights divided by the squared state cost (heavy tails)
+    time_limit: float | None = None  # seconds for the iterations; None: all iterations
+    seed: int = 0
+    exact_check: bool = True  # exact NashConv and Odoni bounds where the product space or quotient fits
+    odoni_sweeps: int = 50  # value-iteration sweeps that tighten the Odoni bounds
+    best_response_iterations: int = 30  # iterations of adp_best_response (large games)
+
+
+def settings_from_config(cfg: dict) -> ADPSettings:
+    """Validated settings from the ``solver`` section (``name`` ignored); unknown keys refused."""
+    cfg = {k: v for k, v in dict(cfg).items() if k != "name"}
+    known = {f for f in ADPSettings.__dataclass_fields__}
+    unknown = sorted(set(cfg) - known)
+    if unknown:
+        raise ConfigError(f"solver.{unknown[0]} is not a setting of solver=adp (allowed: {', '.join(sorted(known))})")
+    d = ADPSettings()
+    get = lambda k: cfg.get(k, getattr(d, k))  # noqa: E731
+    for k in ("pairwise", "exact_check", "relative_weights"):
+        if not isinstance(get(k), bool):
+            raise ConfigError(f"solver.{k} must be true or false, got {get(k)!r}")
+    tl = get("time_limit")
+    return ADPSettings(
+        iterations=checks.integer("solver.iterations", get("iterations"), 1, 100_000),
+        samples=checks.integer("solver.samples", get("samples"), 10, 10_000_000),
+        steps=checks.integer("solver.steps", get("steps"), 1, 1000),
+        exploration=checks.number("solver.exploration", get("exploration"), 0.0, 1.0, high_open=True),
+        ridge=checks.number("solver.ridge", get("ridge"), 0.0, 1e6, low_open=True),
+        step_size=checks.number("solver.step_size", get("step_size"), 0.0, 1.0, low_open=True),
+        pairwise=get("pairwise"),
+        relative_weights=get("relative_weights"),
+        time_limit=None if tl is None else checks.number("solver.time_limit", tl, 0.0, low_open=True),
+        seed=checks.integer("solver.seed", get("seed"), 0),
+        exact_check=get("exact_check"),
+        odoni_sweeps=checks.integer("solver.odoni_sweeps", get("odoni_sweeps"), 0, 100_000),
+        best_response_iterations=checks.integer("solver.best_response_iterations", get("best_response_iterations"),
+                                                1, 100_000),
+    )
+
+
+# -- the value class --------------------------------------------------------------------------
+@dataclass
+class ValueTables:
+    """``h(tau) = sum_k v[gid_k, tau_k] + sum_{k<l} w(k, l; tau_k, tau_l)``, one flat parameter
+    vector ``theta``: the per-group tables ``[G, N]`` first, then one block per unordered pair of
+    groups that has a pair of links (``N x N``; symmetric, ``N (N + 1) / 2`` entries, within a group)."""
+
+    K: int
+    N: int
+    gid: np.ndarray  # [K] each link's group
+    pairwise: bool
+    theta: np.ndarray = field(default=None)
+
+    def __post_init__(self):
+        G, N = int(self.gid.max()) + 1, self.N
+        self.G = G
+        offset = G * N
+        self.pair_offset = {}
+        if self.pairwise:
+            sizes = np.bincount(self.gid, minlength=G)
+            for g in range(G):
+                for h in range(g, G):
+                    if g < h or sizes[g] >= 2:
+                        self.pair_offset[(g, h)] = offset
+                        offset += N * N  # a same-group table keeps N x N slots, symmetric by indexing
+        self.n_params = offset
+        if self.n_params > MAX_PARAMETERS:
+            raise ConfigError(f"solver.pairwise = true with K = {self.K}, N = {N} and {G} groups of links needs "
+                              f"{self.n_params:,} value parameters (more than {MAX_PARAMETERS:,}); use "
+                              "solver.pairwise=false")
+        if self.theta is None:
+            self.theta = np.zeros(self.n_params)
+        k, l = np.triu_indices(self.K, 1) if self.pairwise else (np.zeros(0, int), np.zeros(0, int))
+        self.pk, self.pl = k, l
+        if self.pairwise:
+            g, h = self.gid[k], self.gid[l]
+            swap = g > h  # orient each pair's table as (smaller group, larger group)
+            self.pk, self.pl = np.where(swap, l, k), np.where(swap, k, l)
+            self.same = self.gid[self.pk] == self.gid[self.pl]
+            self.poff = np.array([self.pair_offset[(min(a, b), max(a, b))] for a, b in zip(g, h)], dtype=np.int64)
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.theta[:self.G * self.N].reshape(self.G, self.N)
+
+    def _pair_index(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Parameter index of the pair tables at ``(tau_pk, tau_pl) = (a, b)`` (``[..., P]``)."""
+        lo = np.where(self.same, np.minimum(a, b), a)
+        hi = np.where(self.same, np.maximum(a, b), b)
+        return self.poff + lo * self.N + hi
+
+    def unary(self, tau: np.ndarray) -> np.ndarray:
+        """``[B, K]``: each link's table at its holding time."""
+        return self.v[self.gid, tau]
+
+    def pair(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``[B, P]``: the pair tables at holding times ``a``, ``b`` of the pairs' links."""
+        return self.theta[self._pair_index(a, b)]
+
+    def __call__(self, tau: np.ndarray) -> np.ndarray:
+        tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+        out = self.unary(tau).sum(1)
+        if self.pairwise and len(self.pk):
+            out = out + self.pair(tau[:, self.pk], tau[:, self.pl]).sum(1)
+        return out
+
+    def design(self, tau: np.ndarray) -> sp.csr_array:
+        """The one-hot features ``[B, n_params]`` (h = design @ theta)."""
+        B = len(tau)
+        cols = [self.gid[None, :] * self.N + tau]
+        if self.pairwise and len(self.pk):
+            cols.append(self._pair_index(tau[:, self.pk], tau[:, self.pl]))
+        cols = np.concatenate(cols, 1)
+        rows = np.repeat(np.arange(B), cols.shape[1])
+        return sp.csr_array((np.ones(cols.size), (rows, cols.reshape(-1))), shape=(B, self.n_params))
+
+    def fit(self, tau: np.ndarray, target: np.ndarray, weight: np.ndarray, ridge: float) -> np.ndarray:
+        """``argmin sum_b w_b (h(tau_b) - t_b)^2 + ridge |theta - theta_old|^2`` (exact: sparse
+        normal equations, a direct factorisation)."""
+        X = self.design(tau)
+        A = (X.T @ sp.diags_array(weight) @ X + ridge * sp.eye_array(self.n_params)).tocsc()
+        rhs = X.T @ (weight * target) + ridge * self.theta
+        from scipy.sparse.linalg import spsolve
+
+        return spsolve(A, rhs)
+
+
+# -- stage games ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Links:
+    """The per-link arrays a stage game needs (never the enumerated action lists)."""
+
+    K: int
+    N: int
+    lam: np.ndarray
+    lam_a: np.ndarray
+    c_s: np.ndarray
+    c_a: np.ndarray
+    max_tx: int
+    max_jam: int
+    costs: np.ndarray  # [K, N]
+    eta: float
+
+    @classmethod
+    def of(cls, game: NetworkGame) -> _Links:
+        return cls(game.K, game.N, game.lam, game.lam_a, game.c_s, game.c_a, game.max_tx, game.max_jam,
+                   game.state_costs, game.eta_objective)
+
+
+def stage_coefficients(links: _Links, h: ValueTables, tau: np.ndarray):
+    """``Q(p) = C0 + sum_k alpha_k p_k + sum_{k<l} beta_kl p_k p_l`` at each state: ``C0 [B]``,
+    ``alpha [B, K]``, ``beta [B, K, K]`` (symmetric, zero diagonal; None for an additive ``h``),
+    the exact expectation of ``c(tau') + eta h(tau')`` over independent arrivals with ``p_k``."""
+    B, K = tau.shape
+    plus = np.minimum(tau + 1, links.N - 1)
+    zero = np.zeros_like(tau)
+    ks = np.arange(K)
+    g_plus = links.costs[ks, plus] + links.eta * h.unary(plus)  # [B, K]
+    g_zero = links.costs[ks, zero] + links.eta * h.unary(zero)
+    C0 = g_plus.sum(1)
+    alpha = g_zero - g_plus
+    beta = None
+    if h.pairwise and len(h.pk):
+        k, l = h.pk, h.pl
+        w_pp = h.pair(plus[:, k], plus[:, l])
+        w_0p = h.pair(zero[:, k], plus[:, l])  # link k arrives
+        w_p0 = h.pair(plus[:, k], zero[:, l])
+        w_00 = h.pair(zero[:, k], zero[:, l])
+        e = links.eta
+        C0 = C0 + e * w_pp.sum(1)
+        np.add.at(alpha, (slice(None), k), e * (w_0p - w_pp))
+        np.add.at(alpha, (slice(None), l), e * (w_p0 - w_pp))
+        beta = np.zeros((B, K, K))
+        cross = e * (w_00 - w_0p - w_p0 + w_pp)
+        beta[:, k, l] = cross
+        beta[:, l, k] = cross
+    return C0, alpha, beta
+
+
+def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray):
+    """The additive stage games in marginal form: ``min_x max_y C0 + a.x + b.y + sum_k D_k x_k y_k``
+    with ``a = c_s + lam alpha``, ``b = -c_a``, ``D = -(lam - lam_a) alpha``. The inner max over
+    ``{0 <= y <= 1, sum y <= max_jam}`` is dualised (``min mu max_jam + sum s`` subject to
+    ``s_k + mu >= b_k + D_k x_k``, ``s, mu >= 0``), so each state is one LP in ``(x, s, mu)`` and
+    the jammer's marginals are the duals of those constraints. Returns ``(value [B], x [B, K], y [B, K])``."""
+    B, K = alpha.shape
+    a = links.c_s + links.lam * alpha
+    b = np.broadcast_to(-links.c_a, (B, K))
+    D = -(links.lam - links.lam_a) * alpha
+    val, xs, ys = np.empty(B), np.empty((B, K)), np.empty((B, K))
+    nv, nr = 2 * K + 1, K + 1
+    for lo in range(0, B, LP_CHUNK):
+        n = min(LP_CHUNK, B - lo)
+        blk = np.arange(n)[:, None]
+        c = np.concatenate([a[lo:lo + n], np.ones((n, K)), np.full((n, 1), float(links.max_jam))], 1).reshape(-1)
+        # rows b*nr + k (k < K): D_k x_k - s_k - mu <= -b_k;  row b*nr + K: sum x <= max_tx
+        r = (blk * nr + np.arange(K)).reshape(-1)
+        base = blk * nv
+        rows = np.concatenate([r, r, r, np.repeat(blk[:, 0] * nr + K, K)])
+        cols = np.concatenate([(base + np.arange(K)).reshape(-1), (base + K + np.arange(K)).reshape(-1),
+                               np.repeat(base[:, 0] + 2 * K, K), (base + np.arange(K)).reshape(-1)])
+        data = np.concatenate([D[lo:lo + n].reshape(-1), -np.ones(n * K), -np.ones(n * K), np.ones(n * K)])
+        A = sp.csr_array((data, (rows, cols)), shape=(n * nr, n * nv))
+        rhs = np.concatenate([-b[lo:lo + n], np.full((n, 1), float(links.max_tx))], 1).reshape(-1)
+        bounds = np.tile(np.r_[np.ones(K), np.full(K + 1, np.inf)], n)
+        res = linprog(c, A_ub=A, b_ub=rhs, bounds=np.stack([np.zeros(n * nv), bounds], 1), method="highs")
+        if res.status != 0:
+            raise RuntimeError(f"the compact stage LP failed: {res.message}")
+        sol = res.x.reshape(n, nv)
+        dual = -res.ineqlin.marginals.reshape(n, nr)
+        xs[lo:lo + n] = np.clip(sol[:, :K], 0.0, 1.0)
+        ys[lo:lo + n] = np.clip(dual[:, :K], 0.0, 1.0)
+        val[lo:lo + n] = C0[lo:lo + n] + (c.reshape(n, nv) * sol).sum(1)
+    return val, xs, ys
+
+
+def enumerated_stage(C0: np.ndarray, alpha: np.ndarray, beta, members_c: np.ndarray, members_a: np.ndarray,
+                     links: _Links):
+    """The stage games over the subset lists ``members_c [m, K]``, ``members_a [n, K]``: the full
+    matrix game ``Q[b, i, j]`` solved by :func:`dosrl.matrix_game.solve`. Returns ``(value, x [B, m],
+    y [B, n], Q)``."""
+    Q = _stage_matrix(C0, alpha, beta, members_c, members_a, links)
+    v, x, y = matrix_game.solve(torch.from_numpy(Q))
+    return v.numpy(), x.numpy(), y.numpy(), Q
+
+
+def _stage_matrix(C0, alpha, beta, members_c, members_a, links):
+    T = members_c[:, None, :].astype(float)
+    J = members_a[None, :, :].astype(float)
+    p = T * np.where(J > 0, links.lam_a, links.lam)  # [m, n, K]
+    act = members_c @ links.c_s
+    jam = members_a @ links.c_a
+    Q = C0[:, None, None] + (act[:, None] - jam[None, :])[None] + np.einsum("ijk,bk->bij", p, alpha)
+    if beta is not None:
+        Q = Q + 0.5 * np.einsum("ijk,ijl,bkl->bij", p, p, beta)
+    return Q
+
+
+def systematic_distribution(x: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """Subsets of at most ``cap`` links whose inclusion probabilities are exactly ``x [K]``
+    (``0 <= x <= 1``, ``sum x <= cap``): systematic sampling. Lay the links' intervals of length
+    ``x_k`` end to end; for ``U`` uniform on ``[0, 1)`` the set is the links whose interval holds a
+    point ``U + j``. Each interval holds at most one point (``x_k <= 1``) and link ``k`` is chosen
+    with probability ``x_k``; at most ``ceil(sum x) <= cap`` points fall. The set is constant
+    between the fractional parts of the cumulative sums: at most ``K + 1`` subsets.
+    Returns ``(members [M, K] bool, probs [M])``."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+    total = x.sum()
+    if total > cap:  # rounding past the cap: scale back onto the polytope
+        x = x * (cap / total)
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    cuts = np.unique(np.concatenate([[0.0, 1.0], c - np.floor(c)]))
+    cuts = cuts[(cuts >= 0) & (cuts <= 1)]
+    probs = np.diff(cuts)
+    keep = probs > 1e-15
+    mid = 0.5 * (cuts[:-1] + cuts[1:])[keep]
+    members = _systematic_members(c, mid[:, None])
+    return members, probs[keep] / probs[keep].sum()
+
+
+def _systematic_members(c: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``[..., K]``: the links chosen by systematic sampling at offsets ``u`` (cumulative sums ``c [.., K+1]``)."""
+    count = np.maximum(np.ceil(c - u), 0.0)  # points U + j (j >= 0) below each cumulative sum
+    return np.diff(count, axis=-1) > 0.5
+
+
+# -- policies ---------------------------------------------------------------------------------
+class _StageSolver:
+    """Solves the stage games of ``h`` at any states: compact (additive) or enumerated (pairwise)."""
+
+    def __init__(self, links: _Links, h: ValueTables, members_c=None, members_a=None):
+        self.links, self.h = links, h
+        self.members_c, self.members_a = members_c, members_a
+        self.enumerate = h.pairwise and len(h.pk) > 0
+
+    def solve(self, tau: np.ndarray):
+        """``(value [B], xbar [B, K], ybar [B, K], xdist, ydist)``: the marginals, and where the
+        subsets are enumerated the distributions over them (else None)."""
+        tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+        C0, alpha, beta = stage_coefficients(self.links, self.h, tau)
+        if self.enumerate:
+            v, x, y, _ = enumerated_stage(C0, alpha, beta, self.members_c, self.members_a, self.links)
+            return v, x @ self.members_c, y @ self.members_a, x, y
+        v, x, y = compact_stage(self.links, C0, alpha)
+        return v, x, y, None, None
+
+
+class ADPPolicy:
+    """One player's stationary policy, evaluated lazily per state: the equilibrium of the stage
+    game of ``h`` at ``tau`` (a structural protocol, docs/adp.md "Policies"):
+
+    * ``distribution(tau [K]) -> (members [M, K] bool, probs [M])``;
+    * ``sample(tau [B, K] int64 tensor, generator) -> [B, K] bool tensor``, the chosen subset;
+    * ``marginals(tau [B, K]) -> [B, K]``, ``P(k in subset)``."""
+
+    def __init__(self, stage: _StageSolver, player: str, cache_size: int = 200_000):
+        self.stage = stage
+        self.player = checks.choice("player", player, ("controller", "attacker"))
+        self.cap = stage.links.max_tx if player == "controller" else stage.links.max_jam
+        self._cache: dict = {}
+        self.cache_size = cache_size
+
+    def _solved(self, tau: np.ndarray):
+        """Per state: the marginals and, enumerated, the distribution over the subset list."""
+        tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+        keys = [t.tobytes() for t in tau]
+        missing = [i for i, k in enumerate(keys) if k not in self._cache]
+        if missing:
+            uniq = {keys[i]: i for i in missing}
+            idx = list(uniq.values())
+            _, xbar, ybar, xd, yd = self.stage.solve(tau[idx])
+            marg = xbar if self.player == "controller" else ybar
+            dist = xd if self.player == "controller" else yd
+            if len(self._cache) + len(idx) > self.cache_size:
+                self._cache.clear()
+            for j, i in enumerate(idx):
+                self._cache[keys[i]] = (marg[j], None if dist is None else dist[j])
+        return [self._cache[k] for k in keys]
+
+    def marginals(self, tau) -> np.ndarray:
+        return np.stack([m for m, _ in self._solved(tau)])
+
+    def distribution(self, tau) -> tuple[np.ndarray, np.ndarray]:
+        marg, dist = self._solved(np.asarray(tau).reshape(1, -1))[0]
+        if dist is None:
+            return systematic_distribution(marg, self.cap)
+        members = self.stage.members_c if self.player == "controller" else self.stage.members_a
+        keep = dist > 1e-12
+        return members[keep], dist[keep] / dist[keep].sum()
+
+    def sample(self, tau: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        t = tau.detach().cpu().numpy().astype(np.int64)
+        solved = self._solved(t)
+        u = torch.rand(len(t), generator=generator, dtype=torch.float64).numpy()
+        if solved[0][1] is None:  # systematic sampling at the drawn offset: the marginals exactly
+            marg = np.stack([m for m, _ in solved])
+            marg = marg * np.minimum(1.0, self.cap / np.maximum(marg.sum(1, keepdims=True), 1e-300))
+            c = np.concatenate([np.zeros((len(t), 1)), np.cumsum(marg, 1)], 1)
+            out = _systematic_members(c, u[:, None])
+        else:
+            members = self.stage.members_c if self.player == "controller" else self.stage.members_a
+            dist = np.stack([d for _, d in solved])
+            pick = (np.cumsum(dist, 1) < u[:, None] * dist.sum(1, keepdims=True)).sum(1)
+            out = members[np.minimum(pick, len(members) - 1)]
+        return torch.from_numpy(out).to(tau.device)
+
+    def rows(self, tau: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """``[B, len(masks)]``: the policy over a game's action list (bitmasks, increasing)."""
+        tau = np.atleast_2d(tau)
+        K = tau.shape[1]
+        lookup = {int(m): i for i, m in enumerate(masks)}
+        out = np.zeros((len(tau), len(masks)))
+        solved = self._solved(tau)
+        pow2 = np.int64(1) << np.arange(K, dtype=np.int64)
+        for b, (marg, dist) in enumerate(solved):
+            if dist is None:
+                mem, pr = systematic_distribution(marg, self.cap)
+                np.add.at(out[b], [lookup[int(v)] for v in mem.astype(np.int64) @ pow2], pr)
+            else:
+                out[b] = dist  # the enumerated list is the game's own
+        return out
+
+
+class BestResponsePolicy(ADPPolicy):
+    """A best response by ADP (:func:`adp_best_response`): at each state the deterministic subset
+    minimising (controller) or maximising (attacker) the one-step lookahead of ``h`` against the
+    opponent's marginals there. Same protocol as :class:`ADPPolicy`."""
+
+    def __init__(self, links: _Links, h: ValueTables, player: str, opponent, members=None):
+        self.links, self.h, self.opponent, self.members = links, h, opponent, members
+        self.player = player
+        self.cap = links.max_tx if player == "controller" else links.max_jam
+        self._cache = {}
+        self.cache_size = 200_000
+        self.stage = self
+
+    def solve(self, tau):
+        val, marg = _one_sided(self.links, self.h, tau, self.player, self.opponent, self.members)
+        return (val, marg, marg, None, None)
+
+
+def _one_sided(links: _Links, h: ValueTables, tau: np.ndarray, player: str, opponent, members=None):
+    """The best reply's stage at states ``tau``: value ``[B]`` and its subset ``[B, K]`` (0/1)."""
+    tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+    C0, alpha, beta = stage_coefficients(links, h, tau)
+    B, K = tau.shape
+    if beta is not None:  # pairwise: the full matrix against the opponent's distribution over its list
+        members_c, members_a = members
+        Q = _stage_matrix(C0, alpha, beta, members_c, members_a, links)
+        pow2 = np.int64(1) << np.arange(K, dtype=np.int64)
+        if player == "controller":
+            q = np.einsum("bij,bj->bi", Q, opponent.rows(tau, members_a.astype(np.int64) @ pow2))
+        else:
+            q = np.einsum("bij,bi->bj", Q, opponent.rows(tau, members_c.astype(np.int64) @ pow2))
+        own = members_c if player == "controller" else members_a
+        pick = q.argmin(1) if player == "controller" else q.argmax(1)
+        return q[np.arange(B), pick], own[pick].astype(float)
+    other = opponent.marginals(tau)
+    a = links.c_s + links.lam * alpha
+    D = -(links.lam - links.lam_a) * alpha
+    if player == "controller":
+        coef, const, cap, sign = a + D * other, C0 - other @ links.c_a, links.max_tx, -1.0
+    else:
+        coef, const, cap, sign = -links.c_a + D * other, C0 + other @ a, links.max_jam, 1.0
+    # the best subset: up to cap links with the most favourable coefficients
+    order = np.argsort(sign * -coef, axis=1, kind="stable")[:, :cap]
+    chosen = np.zeros((B, K))
+    np.put_along_axis(chosen, order, 1.0, axis=1)
+    chosen *= (sign * coef) > 0
+    return const + (chosen * coef).sum(1), chosen
+
+
+# -- the price decomposition (warm start) ------------------------------------------------------
+def _single_link_game(links: _Links, k: int, nu: float, mu: float, objective: str) -> SchedulingGame:
+    """Link ``k`` alone with its caps priced: the paper's game (``force_last = false``) with
+    ``c_s + nu`` and ``c_a + mu``."""
+    return SchedulingGame(N=links.N, success=np.array([[0.0, 0.0], [links.lam[k], links.lam_a[k]]]),
+                          cost_controller=np.array([0.0, links.c_s[k] + nu]),
+                          cost_attacker=np.array([0.0, links.c_a[k] + mu]), state_cost=links.costs[k],
+                          force_last=False, objective=objective, eta=links.eta if links.eta < 1 else 1.0 - 1e-8)
+
+
+def price_decomposition(game: NetworkGame, rounds: int = 3, steps: int = 30) -> dict:
+    """Relax the caps to prices: ``nu`` (controller) and ``mu`` (jammer) split the game into
+    single-link paper games with ``c_s + nu``, ``c_a + mu``; each price by bisection so that the
+    links' long-run transmissions (jams) sum to at most ``max_tx`` (``max_jam``), alternating a few
+    rounds. Returns ``nu``, ``mu``, the per-group relative values ``u [G, N]``, the summed gain
+    and the per-link rates."""
+    links = _Links.of(game)
+    groups = game.link_groups()
+    reps = [g[0] for g in groups]
+    sizes = np.array([len(g) for g in groups])
+    cache = {}
+    # strategy iteration's residual is absolute: scaled to the costs, which the prices raise
+    scale = 1.0 + float(links.costs.max()) + float(max(links.c_s.max(), links.c_a.max()))
+
+    def solve_all(nu, mu):
+        # a warm start: 1e-7 of the costs (a large price leaves residuals near 1e-4 that stall)
+        tol = 1e-7 * (scale + nu + mu)
+        key = (nu, mu)
+        if key not in cache:
+            sols, pt, pa = [], [], []
+            for k in reps:
+                sg = _single_link_game(links, k, nu, mu, game.objective)
+                s = solve_stationary(sg, tol=tol)
+                ev = sg.evaluate_pair(s.controller, s.attacker)
+                sols.append(s)
+                pt.append(float(ev.p_transmit))
+                pa.append(float(ev.p_attack))
+            cache[key] = (sols, np.array(pt), np.array(pa))
+        return cache[key]
+
+    def bisect(rate_of, cap):
+        if rate_of(0.0) <= cap + 1e-9:
+            return 0.0
+        hi = 1.0 + float(links.costs.max()) + float(max(links.c_s.max(), links.c_a.max()))
+        while rate_of(hi) > cap + 1e-9:
+            hi *= 4.0
+        lo = 0.0
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rate_of(mid) > cap else (lo, mid)
+        return hi
+
+    nu = mu = 0.0
+    for _ in range(rounds):
+        nu = bisect(lambda v: float(sizes @ solve_all(v, mu)[1]), game.max_tx)
+        mu = bisect(lambda v: float(sizes @ solve_all(nu, v)[2]), game.max_jam)
+    sols, pt, pa = solve_all(nu, mu)
+    u = np.stack([s.relative_values for s in sols])
+    return {"nu": nu, "mu": mu, "u": u, "gain": float(sizes @ np.array([s.value for s in sols])),
+            "p_transmit": pt, "p_attack": pa, "groups": groups}
+
+
+# -- the solver -------------------------------------------------------------------------------
+@dataclass(repr=False)
+class ADPResult:
+    """What :func:`solve_adp` returns: the lazy policies, the value tables, the gain estimate and,
+    where the product space or quotient fits, policy rows on its states (``exact_game``)."""
+
+    controller: ADPPolicy
+    attacker: ADPPolicy
+    h: ValueTables
+    value_estimate: float
+    iterations: int
+    solve_s: float
+    history: list
+    prices: dict
+    exact_game: NetworkGame | None = None
+    x: np.ndarray | None = None  # [S, m] over exact_game's states
+    y: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        return f"ADPResult(value_estimate = {self.value_estimate:.6g}, iterations = {self.iterations})"
+
+
+def _groups_index(game: NetworkGame) -> np.ndarray:
+    gid = np.empty(game.K, dtype=np.int64)
+    for i, g in enumerate(game.link_groups()):
+        gid[list(g)] = i
+    return gid
+
+
+def _subset_lists(game: NetworkGame, pairwise: bool):
+    """The subset lists a pairwise stage game enumerates (the game's own action lists), refused
+    with their size past :data:`MAX_STAGE_CELLS`; None for an additive value."""
+    if not pairwise or game.K < 2:
+        return None, None
+    m, n = (sum(math.comb(game.K, i) for i in range(c + 1)) for c in (game.max_tx, game.max_jam))
+    if m * n > MAX_STAGE_CELLS:
+        raise ConfigError(f"solver.pairwise = true enumerates the stage games' subsets: {m:,} x {n:,} = {m * n:,} "
+                          f"cells per state at K = {game.K}, max_tx = {game.max_tx}, max_jam = {game.max_jam} "
+                          f"(at most {MAX_STAGE_CELLS:,}); use solver.pairwise=false")
+    return game.transmits(), game.jams()
+
+
+def _exact_target(game: NetworkGame):
+    """The game exact analysis runs on (the quotient where it applies), or None where its states
+    or policy rows would not fit."""
+    if game.K > 16:
+        return None
+    from ..network_quotient import quotient_size
+
+    groups = game.link_groups() if game.symmetry != "off" else tuple((k,) for k in range(game.K))
+    S = quotient_size(game.N, groups)
+    m, n = (sum(math.comb(game.K, i) for i in range(c + 1)) for c in (game.max_tx, game.max_jam))
+    if S > MAX_QUOTIENT_STATES or S * (m + n) > MAX_EXACT_ROWS or S * m * n > 20 * MAX_EXACT_ROWS:
+        return None
+    return quotient(game)
+
+
+def _step(links: _Links, tau: np.ndarray, xbar, ybar, xd, yd, members_c, members_a, rng) -> np.ndarray:
+    """One step of the chains under the stage games' strategies (subsets drawn, then arrivals)."""
+    B, K = tau.shape
+    u = rng.random((B, 2))
+    if xd is None:
+        T = _draw_systematic(xbar, links.max_tx, u[:, 0])
+        J = _draw_systematic(ybar, links.max_jam, u[:, 1])
+    else:
+        T = members_c[(np.cumsum(xd, 1) < u[:, :1] * xd.sum(1, keepdims=True)).sum(1).clip(0, len(members_c) - 1)]
+        J = members_a[(np.cumsum(yd, 1) < u[:, 1:] * yd.sum(1, keepdims=True)).sum(1).clip(0, len(members_a) - 1)]
+    p = T * np.where(J, links.lam_a, links.lam)
+    arrive = rng.random((B, K)) < p
+    return np.where(arrive, 0, np.minimum(tau + 1, links.N - 1))
+
+
+def _draw_systematic(marg: np.ndarray, cap: int, u: np.ndarray) -> np.ndarray:
+    marg = np.clip(marg, 0.0, 1.0)
+    marg = marg * np.minimum(1.0, cap / np.maximum(marg.sum(1, keepdims=True), 1e-300))
+    c = np.concatenate([np.zeros((len(marg), 1)), np.cumsum(marg, 1)], 1)
+    return _systematic_members(c, u[:, None])
+
+
+def _rvi(links, h, solve_at, settings: ADPSettings, rng, average: bool, iterations: int, step_fn, t0):
+    """Relative value iteration on sampled states: the fitted tables ``h`` move towards ``T h`` (minus
+    ``T h`` at the all-zero state for the average cost). ``solve_at(tau)`` returns the stage values
+    and what ``step_fn`` needs to move the chains. Returns the gain estimate, iterations done, history."""
+    K, N = links.K, links.N
+    n_unif = int(round(settings.exploration * settings.samples))
+    n_chain = max(1, (settings.samples - n_unif) // settings.steps)
+    chains = rng.integers(0, N, size=(n_chain, K))
+    history, gain, it = [], float("nan"), 0
+    zero = np.zeros((1, K), dtype=np.int64)
+    mean_theta, n_avg = np.zeros_like(h.theta), 0
+    base = float(links.costs[:, 0].sum() + links.c_s.sum() + links.c_a.sum()) + 1.0
+    for it in range(1, iterations + 1):
+        taus, targets = [], []
+        for _ in range(settings.steps):
+            val, aux = solve_at(chains)
+            taus.append(chains)
+            targets.append(val)
+            chains = step_fn(chains, aux)
+        if n_unif:
+            uni = rng.integers(0, N, size=(n_unif, K))
+            taus.append(uni)
+            targets.append(solve_at(uni)[0])
+        ref = float(solve_at(zero)[0][0])
+        tau = np.concatenate(taus)
+        target = np.concatenate(targets)
+        n_occ = len(tau) - n_unif
+        w = np.concatenate([np.full(n_occ, (1.0 - settings.exploration) / n_occ),
+                            np.full(n_unif, settings.exploration / max(n_unif, 1))])[:len(tau)]
+        if settings.relative_weights:
+            # heavy-tailed costs: fit relative errors, so that the states the pair lives in are not
+            # outweighed by the huge values of the explored tails (docs/adp.md "The fit")
+            scale = links.costs[np.arange(K), tau].sum(1) + base
+            w = w / scale ** 2
+        before = h(tau)
+        # the pair's gain: under its stationary law E[T h - h] is exactly the gain whatever h is, so
+        # the occupation samples' mean of T h - h estimates it (the uniform share left out)
+        occ = (target[:n_occ] - before[:n_occ]).mean() if average else (1.0 - links.eta) * ref
+        if average:
+            target = target - ref
+        new = h.fit(tau, target, w / w.sum(), settings.ridge)
+        h.theta = (1.0 - settings.step_size) * h.theta + settings.step_size * new
+        # the iterates are noisy (each fit sees a fresh sample): the second half's are averaged
+        if it > iterations // 2:
+            n_avg += 1
+            mean_theta += (h.theta - mean_theta) / n_avg
+        # the level of the targets: the gain (average cost; h(0) is pinned near 0 by the fit), or
+        # the normalised discounted value of the all-zero state
+        gain = ref if average else (1.0 - links.eta) * ref
+        resid = float(np.sqrt(np.sum(w / w.sum() * (target - before) ** 2)))
+        history.append({"iteration": it, "gain": gain, "occupation_gain": float(occ), "bellman_residual": resid, "s": time.perf_counter() - t0})
+        if settings.time_limit is not None and time.perf_counter() - t0 > settings.time_limit:
+            break
+    if n_avg:
+        h.theta = mean_theta
+    # the estimate: the occupation gains of the second half of the iterations, averaged
+    tail = [r["occupation_gain"] for r in history[len(history) // 2:]]
+    return float(np.mean(tail)), it, history
+
+
+def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResult:
+    """``solver=adp`` on ``game`` (see the module docstring). Where the product space or quotient
+    fits and ``settings.exact_check``, the result also holds policy rows on its states (``x``, ``y``)."""
+    settings = settings or ADPSettings()
+    if not isinstance(game, NetworkGame):
+        raise ConfigError("solver=adp solves network games (game=network)")
+    t0 = time.perf_counter()
+    links = _Links.of(game)
+    rng = np.random.default_rng(settings.seed)
+    members_c, members_a = _subset_lists(game, settings.pairwise)
+    gid = _groups_index(game)
+    h = ValueTables(game.K, game.N, gid, settings.pairwise and game.K >= 2)
+    prices = price_decomposition(game)
+    h.v[:] = prices["u"]
+    stage = _StageSolver(links, h, members_c, members_a)
+
+    def solve_at(tau):
+        v, xbar, ybar, xd, yd = stage.solve(tau)
+        return v, (xbar, ybar, xd, yd)
+
+    def step_fn(tau, aux):
+        return _step(links, tau, *aux, members_c, members_a, rng)
+
+    gain, it, history = _rvi(links, h, solve_at, settings, rng, game.objective == "average", settings.iterations,
+                             step_fn, t0)
+    res = ADPResult(controller=ADPPolicy(stage, "controller"), attacker=ADPPolicy(stage, "attacker"), h=h,
+                    value_estimate=gain, iterations=it, solve_s=0.0, history=history,
+                    prices={k: v for k, v in prices.items() if k in ("nu", "mu", "gain")})
+    if settings.exact_check:
+        target = _exact_target(game)
+        if target is not None:
+            tau = target.taus()
+            res.exact_game = target
+            res.x = _rows(res.controller, tau, target.controller_actions)
+            res.y = _rows(res.attacker, tau, target.attacker_actions)
+    res.solve_s = time.perf_counter() - t0
+    return res
+
+
+def _rows(policy: ADPPolicy, tau: np.ndarray, masks: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    out = np.empty((len(tau), len(masks)))
+    for lo in range(0, len(tau), chunk):
+        out[lo:lo + chunk] = policy.rows(tau[lo:lo + chunk], masks)
+        policy._cache.clear()  # the rows hold them now
+    return out
+
+
+def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSettings | None = None,
+                      iterations: int | None = None) -> tuple[BestResponsePolicy, float]:
+    """``player``'s best response to the fixed ``opponent`` (anything with ``marginals(tau)``, e.g.
+    an :class:`ADPPolicy`) by the same ADP machinery: a single-agent problem whose stage is a
+    one-sided min (controller) or max (attacker) over own subsets against the opponent's marginals
+    at that state. Returns the reply (a :class:`BestResponsePolicy`, the same protocol as
+    :class:`ADPPolicy`) and its ADP gain estimate (not a bound: the reply's value against the
+    opponent, estimated by Monte Carlo or exactly, is the bound)."""
+    settings = settings or ADPSettings()
+    player = checks.choice("player", player, ("controller", "attacker"))
+    t0 = time.perf_counter()
+    links = _Links.of(game)
+    rng = np.random.default_rng(settings.seed + 1)
+    members_c, members_a = _subset_lists(game, settings.pairwise)
+    own = (members_c, members_a)
+    gen = torch.Generator().manual_seed(settings.seed + 1)
+    h = ValueTables(game.K, game.N, _groups_index(game), settings.pairwise and game.K >= 2)
+    if isinstance(getattr(opponent, "stage", None), _StageSolver):
+        h.theta = opponent.stage.h.theta.copy()  # the equilibrium's tables: a close start
+    else:
+        h.v[:] = price_decomposition(game)["u"]
+    reply = BestResponsePolicy(links, h, player, opponent, own)
+
+    def solve_at(tau):
+        val, mine = _one_sided(links, h, tau, player, opponent, own)
+        return val, mine
+
+    def step_fn(tau, mine):
+        other = opponent.sample(torch.from_numpy(tau), gen).numpy()
+        T, J = (mine > 0.5, other) if player == "controller" else (other, mine > 0.5)
+        p = T * np.where(J, links.lam_a, links.lam)
+        arrive = rng.random(tau.shape) < p
+        return np.where(arrive, 0, np.minimum(tau + 1, links.N - 1))
+
+    n = iterations or settings.best_response_iterations
+    gain, _, _ = _rvi(links, h, solve_at, replace(settings, pairwise=h.pairwise), rng,
+                      game.objective == "average", n, step_fn, t0)
+    return reply, gain
+
+
+def odoni_upper_bound(game: NetworkGame, x: np.ndarray, y: np.ndarray, h1: np.ndarray | None = None,
+                      h2: np.ndarray | None = None, sweeps: int = 50) -> dict:
+    """A certified upper bound on NashConv from Bellman sweeps over ``game``'s states (product or
+    quotient). For the attacker's reply MDP to ``x``, any ``h`` with ``T h <= h + delta`` (``T``
+    its Bellman max operator) gives ``J(x, a) <= delta`` for every reply ``a`` (telescoping; with a
+    discount ``eta < 1``: ``(1 - eta) V(0) <= (1 - eta) h(0) + delta``); symmetrically the
+    controller's reply to ``y`` is worth at least ``min_s (T h - h)(s)``. So NashConv ``<=
+    max_s (T_x h1 - h1) - min_s (T_y h2 - h2)``; value-iteration sweeps from ``h1``, ``h2``
+    tighten it (the best over the sweeps is kept). Returns the bound and its two sides."""
+    eta = game.eta_objective
+    sides = {}
+    for player, pol, h, sign in (("attacker", x, h1, 1.0), ("controller", y, h2, -1.0)):
+        cost, T = game.reply_mdp(pol, player)
+        S, k = cost.shape
+        u = np.zeros(S) if h is None else np.asarray(h, dtype=np.float64).copy()
+        best = math.inf
+        for _ in range(max(sweeps, 1)):
+            q = (cost.reshape(-1) + eta * (T @ u)).reshape(S, k)
+            tu = q.max(1) if sign > 0 else q.min(1)
+            d = tu - u
+            edge = d.max() if sign > 0 else d.min()
+            bound = (1.0 - eta) * u[0] + edge if eta < 1 else edge
+            best = min(best, sign * bound)
+            u = tu - tu[0] if eta == 1 else tu
+        sides[player] = sign * best
+    return {"nash_conv_upper": sides["attacker"] - sides["controller"], "attacker_upper": sides["attacker"],
+            "controller_lower": sides["controller"]}
+
+
+def random_network_config(K: int, seed: int = 0) -> dict:
+    """A seeded draw of heterogeneous links for ``game=network`` (docs/adp.md): scalar plants
+    ``A ~ U(1.0, 1.15)`` (the rest of the paper's scalar form: ``B = C = Q = W = 1``, ``R = 0.5``,
+    ``U = 0.1``), ``lam ~ U(0.85, 0.98)``, ``lam_a ~ U(0.4, 0.7) lam``, ``c_s ~ U(2, 8)``, ``c_a ~
+    U(2, 8)``. Returns the ``game`` keys (``plants``, ``lam``, ``lam_a``, ``c_s``, ``c_a``)."""
+    rng = np.random.default_rng(seed)
+    A = rng.uniform(1.0, 1.15, K)
+    lam = rng.uniform(0.85, 0.98, K)
+    lam_a = lam * rng.uniform(0.4, 0.7, K)
+    plants = [{"A": [[float(a)]], "B": [[1.0]], "C": [[1.0]], "Q": [[1.0]], "R": [[0.5]], "W": [[1.0]],
+               "U": [[0.1]]} for a in A]
+    return {"plants": plants, "lam": lam.round(4).tolist(), "lam_a": lam_a.round(4).tolist(),
+            "c_s": rng.uniform(2, 8, K).round(3).tolist(), "c_a": rng.uniform(2, 8, K).round(3).tolist()}
+
