@@ -15,7 +15,7 @@ from dosrl.cli.training import LEARNERS, LoopSettings
 from dosrl.config import conf_dir
 from dosrl.solvers.exact import solve_stationary
 
-GROUPS = ("exact", "nash_q", "minimax_dqn", "model_based")
+GROUPS = ("exact", "nash_q", "minimax_dqn", "model_based", "adp")
 NO_DEFAULT = object()  # a field the code gives no default: the YAML must give one
 FOLLOWS_GAME = "null: the learner follows game.objective and game.eta (cli/training.py, _follow_game, _same_eta)"
 UNTIL_TIME_LIMIT = ("null: until solver.time_limit where one is set, else the field's default, which the YAML's "
@@ -50,6 +50,10 @@ def _field_default(f: dataclasses.Field):
 
 def code_defaults(group: str) -> dict:
     """Every setting of ``group`` the code reads, with its default there (or :data:`NO_DEFAULT`)."""
+    if group == "adp":  # the planner's settings dataclass (dosrl.solvers.adp)
+        from dosrl.solvers.adp import ADPSettings
+
+        return {f.name: _field_default(f) for f in dataclasses.fields(ADPSettings)}
     if group == "exact":
         params = list(inspect.signature(solve_stationary).parameters.values())[1:]  # after the game
         return {p.name: NO_DEFAULT if p.default is p.empty else p.default for p in params}
@@ -96,7 +100,7 @@ def test_every_default_is_the_yaml_s(group):
 
 def test_every_solver_group_is_covered():
     assert sorted(p.stem for p in (conf_dir() / "solver").glob("*.yaml")) == sorted(GROUPS)
-    assert set(LEARNERS) == set(GROUPS) - {"exact"}
+    assert set(LEARNERS) == set(GROUPS) - {"exact", "adp"}
 
 
 @pytest.mark.parametrize("group", sorted(LEARNERS))

@@ -37,6 +37,8 @@ __all__ = ["solve_command", "main", "SOLVERS"]
 # the learners (TorchRL, TensorBoard) and Monte Carlo are imported only by the runs that use
 # them: an exact solve starts seconds sooner (tests/test_layout.py keeps this list true)
 SOLVERS = ("exact", "nash_q", "minimax_dqn", "model_based")
+# planners that read the game's model, beside the exact solver (docs/adp.md)
+PLANNERS = ("adp",)
 
 
 def run_exact(cfg: DictConfig, game: Game) -> tuple[Solution, dict]:
@@ -54,8 +56,12 @@ def run_exact(cfg: DictConfig, game: Game) -> tuple[Solution, dict]:
 @guarded
 def solve_command(cfg: DictConfig) -> dict:
     solver = str(cfg.solver.name)
-    checks.choice("solver.name", solver, SOLVERS)
+    checks.choice("solver.name", solver, SOLVERS + PLANNERS)
     _, game = build(cfg)
+    if solver == "adp":
+        from .adp import run_adp
+
+        return run_adp(cfg, game)
     if solver == "exact":  # game.symmetry: identical links solved on sorted holding times
         game = quotient(game)
     kind = kind_of(game)

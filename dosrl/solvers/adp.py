@@ -48,7 +48,7 @@ from ..network_quotient import MAX_QUOTIENT_STATES, quotient
 from .exact import solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
-           "solve_adp", "adp_best_response", "compact_stage", "enumerated_stage", "systematic_distribution",
+           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage", "systematic_distribution",
            "price_decomposition", "odoni_upper_bound", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS"]
 
@@ -732,6 +732,19 @@ def _rows(policy: ADPPolicy, tau: np.ndarray, masks: np.ndarray, chunk: int = 40
     return out
 
 
+def policies_from_tables(game: NetworkGame, tables) -> tuple[ADPPolicy, ADPPolicy]:
+    """The lazy pair of a run's ``value_tables.npz`` (a path or its loaded arrays) on ``game``."""
+    data = np.load(tables) if not isinstance(tables, dict) else tables
+    h = ValueTables(int(data["K"]), int(data["N"]), np.asarray(data["gid"]), bool(data["pairwise"]),
+                    np.asarray(data["theta"], dtype=np.float64))
+    if (h.K, h.N) != (game.K, game.N) or not np.array_equal(h.gid, _groups_index(game)):
+        raise ConfigError(f"these value tables are for K = {h.K}, N = {h.N} and link groups {h.gid.tolist()}, "
+                          f"not this game's (K = {game.K}, N = {game.N})")
+    members_c, members_a = _subset_lists(game, h.pairwise)
+    stage = _StageSolver(_Links.of(game), h, members_c, members_a)
+    return ADPPolicy(stage, "controller"), ADPPolicy(stage, "attacker")
+
+
 def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSettings | None = None,
                       iterations: int | None = None) -> tuple[BestResponsePolicy, float]:
     """``player``'s best response to the fixed ``opponent`` (anything with ``marginals(tau)``, e.g.
@@ -779,8 +792,8 @@ def odoni_upper_bound(game: NetworkGame, x: np.ndarray, y: np.ndarray, h1: np.nd
     its Bellman max operator) gives ``J(x, a) <= delta`` for every reply ``a`` (telescoping; with a
     discount ``eta < 1``: ``(1 - eta) V(0) <= (1 - eta) h(0) + delta``); symmetrically the
     controller's reply to ``y`` is worth at least ``min_s (T h - h)(s)``. So NashConv ``<=
-    max_s (T_x h1 - h1) - min_s (T_y h2 - h2)``; value-iteration sweeps from ``h1``, ``h2``
-    tighten it (the best over the sweeps is kept). Returns the bound and its two sides."""
+    max_s (T_x h1 - h1) - min_s (T_y h2 - h2)``; damped value-iteration sweeps from ``h1``, ``h2``
+    (the ADP tables at the states, say) tighten it (the best over the sweeps is kept). Returns the bound and its two sides."""
     eta = game.eta_objective
     sides = {}
     for player, pol, h, sign in (("attacker", x, h1, 1.0), ("controller", y, h2, -1.0)):
@@ -795,7 +808,11 @@ def odoni_upper_bound(game: NetworkGame, x: np.ndarray, y: np.ndarray, h1: np.nd
             edge = d.max() if sign > 0 else d.min()
             bound = (1.0 - eta) * u[0] + edge if eta < 1 else edge
             best = min(best, sign * bound)
-            u = tu - tu[0] if eta == 1 else tu
+            # damped sweeps (the aperiodicity transform): plain ones can cycle on these near-periodic
+            # chains; every h gives a valid bound, so the damping only changes how fast it tightens
+            u = u + 0.5 * d
+            if eta == 1:
+                u = u - u[0]
         sides[player] = sign * best
     return {"nash_conv_upper": sides["attacker"] - sides["controller"], "attacker_upper": sides["attacker"],
             "controller_lower": sides["controller"]}

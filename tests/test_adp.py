@@ -1,0 +1,205 @@
+"""solver=adp (docs/adp.md): the compact stage games against the full subset matrix games, the
+rounding, the exact Bellman expectations, ADP against the exact solver on small games, and the
+exploitability bounds against the exact NashConv."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import dosrl
+from dosrl import matrix_game
+from dosrl.errors import ConfigError
+from dosrl.solvers import adp
+
+PLANT = dosrl.make_system(A=[[1.1]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[0.5]], W=[[1.0]], U=[[0.1]])
+
+
+def hetero(K=4, N=8, max_tx=2, max_jam=2, **kw):
+    return dosrl.make_network_game([PLANT] * K, N=N, lam=[0.9, 0.85, 0.95, 0.9][:K], lam_a=[0.5, 0.4, 0.3, 0.6][:K],
+                                   c_s=[3, 4, 5, 2.0][:K], c_a=[2, 3, 4, 5.0][:K], max_tx=max_tx, max_jam=max_jam,
+                                   symmetry="off", **kw)
+
+
+def brute_expectation(game, h, tau, T, J):
+    """E[c(tau') + eta h(tau')] + action costs, summed over all 2^K arrival sets (independent of the code's algebra)."""
+    p = T * np.where(J, game.lam_a, game.lam)
+    total = T @ game.c_s - J @ game.c_a
+    for arr in itertools.product([0, 1], repeat=game.K):
+        arr = np.array(arr, dtype=bool)
+        pr = np.prod(np.where(arr, p, 1 - p))
+        nxt = np.where(arr, 0, np.minimum(tau + 1, game.N - 1))
+        total += pr * (game.state_costs[np.arange(game.K), nxt].sum() + game.eta_objective * h(nxt[None])[0])
+    return total
+
+
+@pytest.mark.parametrize("pairwise", [False, True])
+def test_stage_matrix_is_the_exact_expectation(pairwise):
+    game = hetero()
+    rng = np.random.default_rng(1)
+    h = adp.ValueTables(game.K, game.N, np.array([0, 0, 1, 2]), pairwise)
+    h.theta = rng.normal(size=h.n_params) * 3
+    tau = rng.integers(0, game.N, (3, game.K))
+    C0, al, be = adp.stage_coefficients(adp._Links.of(game), h, tau)
+    Q = adp._stage_matrix(C0, al, be, game.transmits(), game.jams(), adp._Links.of(game))
+    for b in range(3):
+        for i, j in [(0, 0), (3, 1), (7, 5), (len(game.transmits()) - 1, len(game.jams()) - 1)]:
+            assert Q[b, i, j] == pytest.approx(brute_expectation(game, h, tau[b], game.transmits()[i], game.jams()[j]),
+                                               rel=1e-12, abs=1e-9)
+
+
+def test_symmetric_pair_table_within_a_group():
+    h = adp.ValueTables(3, 5, np.zeros(3, dtype=np.int64), True)
+    h.theta = np.random.default_rng(0).normal(size=h.n_params)
+    taus = np.array(list(itertools.permutations([0, 2, 4])))
+    assert np.ptp(h(taus)) < 1e-12  # one group: h is invariant under permuting its links
+
+
+def _rows_from_marginals(game, marg, cap, masks):
+    members, probs = adp.systematic_distribution(marg, cap)
+    lookup = {int(m): i for i, m in enumerate(masks)}
+    out = np.zeros(len(masks))
+    for mem, p in zip(members.astype(np.int64) @ (1 << np.arange(game.K)), probs):
+        out[lookup[int(mem)]] += p
+    return out
+
+
+@pytest.mark.parametrize("caps", [(1, 1), (2, 1), (2, 2), (3, 2)])
+def test_compact_stage_solves_the_full_subset_game(caps):
+    game = hetero(max_tx=caps[0], max_jam=caps[1])
+    links = adp._Links.of(game)
+    rng = np.random.default_rng(caps[0] * 10 + caps[1])
+    h = adp.ValueTables(game.K, game.N, np.arange(game.K), False, rng.normal(size=game.K * game.N) * 5)
+    tau = rng.integers(0, game.N, (40, game.K))
+    C0, al, be = adp.stage_coefficients(links, h, tau)
+    v, x, y = adp.compact_stage(links, C0, al)
+    Q = adp._stage_matrix(C0, al, be, game.transmits(), game.jams(), links)
+    v_full, _, _ = matrix_game.solve(torch.from_numpy(Q), method="lp")
+    np.testing.assert_allclose(v, v_full.numpy(), rtol=1e-9, atol=1e-9)
+    for b in range(len(tau)):
+        X = _rows_from_marginals(game, x[b], game.max_tx, game.controller_actions)
+        Y = _rows_from_marginals(game, y[b], game.max_jam, game.attacker_actions)
+        gap = (X @ Q[b]).max() - (Q[b] @ Y).min()  # both strategies' exploitability in the full game
+        assert -1e-9 <= gap <= 1e-7 * max(1.0, abs(v[b]))
+
+
+def test_systematic_rounding_realises_the_marginals():
+    rng = np.random.default_rng(3)
+    for cap in (1, 2, 4):
+        for _ in range(20):
+            x = rng.uniform(0, 1, 9)
+            x *= min(1.0, cap / x.sum() * rng.uniform(0.5, 1.0))
+            members, probs = adp.systematic_distribution(x, cap)
+            assert probs.min() > 0 and probs.sum() == pytest.approx(1.0, abs=1e-12)
+            np.testing.assert_allclose(probs @ members, x, atol=1e-12)
+            assert members.sum(1).max() <= cap
+            assert len(members) <= len(x) + 1
+
+
+def test_lazy_policy_samples_its_marginals():
+    game = hetero()
+    res = adp.solve_adp(game, adp.ADPSettings(iterations=3, samples=200, pairwise=False, exact_check=False))
+    tau = torch.tensor([[3, 1, 0, 6]] * 20000)
+    gen = torch.Generator().manual_seed(0)
+    for pol, cap in ((res.controller, game.max_tx), (res.attacker, game.max_jam)):
+        s = pol.sample(tau, gen)
+        assert s.dtype == torch.bool and s.shape == (20000, 4) and int(s.sum(1).max()) <= cap
+        members, probs = pol.distribution(np.array([3, 1, 0, 6]))
+        np.testing.assert_allclose(s.double().mean(0).numpy(), probs @ members, atol=0.015)
+
+
+def small_identical(N=8, K=2, max_tx=1):
+    return dosrl.make_network_game([PLANT] * K, N=N, lam=0.9, lam_a=0.5, c_s=3.0, c_a=2.0, max_tx=max_tx)
+
+
+@pytest.mark.parametrize("game_of", [lambda: small_identical(), lambda: small_identical(N=6, K=3, max_tx=2),
+                                     pytest.param(lambda: hetero(K=2, N=8, max_tx=1, max_jam=1), marks=pytest.mark.slow),
+                                     pytest.param(lambda: hetero(K=3, N=6, max_tx=1, max_jam=1), marks=pytest.mark.slow)])
+def test_adp_against_exact(game_of):
+    game = game_of()
+    exact = dosrl.solve(game)
+    res = adp.solve_adp(game, adp.ADPSettings(iterations=25, samples=2000))
+    nc = res.exact_game.nash_conv(res.x, res.y)
+    assert 0 <= nc.nash_conv <= 0.01 * exact.value
+    assert nc.value == pytest.approx(exact.value, rel=0.01)
+    assert res.value_estimate == pytest.approx(exact.value, rel=0.03)
+    # Odoni: the certified upper bound holds
+    h = res.h(res.exact_game.taus())
+    up = adp.odoni_upper_bound(res.exact_game, res.x, res.y, h, h, sweeps=30)
+    assert up["nash_conv_upper"] >= nc.nash_conv - 1e-9 * exact.value
+    assert up["attacker_upper"] >= nc.attacker_best_response - 1e-9 * exact.value
+    assert up["controller_lower"] <= nc.controller_best_response + 1e-9 * exact.value
+
+
+def test_odoni_bound_of_an_equilibrium_and_of_a_bad_pair():
+    game = hetero(K=2, N=8, max_tx=1, max_jam=1)
+    sol = dosrl.solve(game)
+    up = adp.odoni_upper_bound(game, sol.controller, sol.attacker, sol.relative_values, sol.relative_values)
+    assert -1e-7 <= up["nash_conv_upper"] <= 1e-6  # at the fixed point the bound is tight
+    x = np.full_like(sol.controller, 1.0 / sol.controller.shape[1])
+    y = np.full_like(sol.attacker, 1.0 / sol.attacker.shape[1])
+    nc = game.nash_conv(x, y).nash_conv
+    for sweeps in (1, 5, 50):
+        assert adp.odoni_upper_bound(game, x, y, sweeps=sweeps)["nash_conv_upper"] >= nc - 1e-9
+
+
+def test_best_responses_give_a_lower_bound():
+    game = small_identical(N=8, K=2)
+    res = adp.solve_adp(game, adp.ADPSettings(iterations=4, samples=300))  # a deliberately rough pair
+    nc = res.exact_game.nash_conv(res.x, res.y)
+    g = res.exact_game
+    br_a, _ = adp.adp_best_response(game, res.controller, "attacker", adp.ADPSettings(samples=500), iterations=10)
+    br_c, _ = adp.adp_best_response(game, res.attacker, "controller", adp.ADPSettings(samples=500), iterations=10)
+    ya = br_a.rows(g.taus(), g.attacker_actions)
+    xc = br_c.rows(g.taus(), g.controller_actions)
+    lower = g.evaluate_pair(res.x, ya).value - g.evaluate_pair(xc, res.y).value
+    assert lower <= nc.nash_conv + 1e-9 * abs(nc.value)
+    assert lower >= 0.5 * nc.nash_conv  # the ADP replies find most of the exploitability
+
+
+def test_fixed_seed_reproduces():
+    game = hetero(K=3, N=6, max_tx=1, max_jam=1)
+    a = adp.solve_adp(game, adp.ADPSettings(iterations=3, samples=300, seed=5))
+    b = adp.solve_adp(game, adp.ADPSettings(iterations=3, samples=300, seed=5))
+    np.testing.assert_array_equal(a.h.theta, b.h.theta)
+    np.testing.assert_array_equal(a.x, b.x)
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("iterations", 0, "solver.iterations"), ("samples", 5, "solver.samples"), ("exploration", 1.0, "solver.exploration"),
+    ("ridge", 0.0, "solver.ridge"), ("step_size", 1.5, "solver.step_size"), ("pairwise", "yes", "solver.pairwise"),
+    ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus")])
+def test_bad_settings_are_refused(key, value, needle):
+    with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
+        adp.settings_from_config({"name": "adp", key: value})
+
+
+def test_too_large_problems_are_refused_with_their_size():
+    big = dosrl.make_network_game([PLANT] * 20, N=30, max_tx=4, max_jam=2, warn=False)
+    with pytest.raises(ConfigError, match="1,307,356 cells"):
+        adp.solve_adp(big, adp.ADPSettings(pairwise=True))
+    het = dosrl.make_network_game([PLANT] * 80, N=30, lam=list(np.linspace(0.8, 0.95, 80)), max_tx=2, warn=False)
+    with pytest.raises(ConfigError, match="value parameters"):
+        adp.ValueTables(80, 30, adp._groups_index(het), True)
+
+
+def test_large_games_build_lazily():
+    """K = 100: building the game and the price decomposition touch no 2^K list."""
+    game = dosrl.make_network_game([PLANT] * 100, N=30, max_tx=10, max_jam=10, c_s=3.0, c_a=2.0, warn=False)
+    prices = adp.price_decomposition(game)
+    assert prices["nu"] > 0  # 100 links compete for 10 slots: the price makes them fit
+    assert 100 * prices["p_transmit"][0] <= 10 + 1e-9
+    relaxed = adp.price_decomposition(dosrl.make_network_game([PLANT] * 100, N=30, max_tx=100, max_jam=10, c_s=3.0,
+                                                              c_a=2.0, warn=False))
+    assert relaxed["nu"] == 0 and 100 * relaxed["p_transmit"][0] > 10  # the cap binds: without it, more
+    assert adp._exact_target(game) is None
+
+
+def test_random_network_config_is_seeded_and_valid():
+    a, b = adp.random_network_config(5, seed=2), adp.random_network_config(5, seed=2)
+    assert json.dumps(a) == json.dumps(b)
+    game = dosrl.network.network_from_config({**a, "N": 10}, dict(A=[[1.1]], B=[[1.0]], C=[[1.0]], Q=[[1.0]],
+                                                                  R=[[0.5]], W=[[1.0]], U=[[0.1]]), warn=False)
+    assert game.K == 5 and len(game.link_groups()) == 5
