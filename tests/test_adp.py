@@ -145,18 +145,23 @@ def test_odoni_bound_of_an_equilibrium_and_of_a_bad_pair():
         assert adp.odoni_upper_bound(game, x, y, sweeps=sweeps)["nash_conv_upper"] >= nc - 1e-9
 
 
-def test_best_responses_give_a_lower_bound():
-    game = small_identical(N=8, K=2)
-    res = adp.solve_adp(game, adp.ADPSettings(iterations=4, samples=300))  # a deliberately rough pair
+@pytest.mark.parametrize("pairwise", [True, False])
+def test_best_responses_give_a_lower_bound(pairwise):
+    game = small_identical(N=8, K=2) if pairwise else hetero(K=3, N=6, max_tx=2, max_jam=1)
+    st = adp.ADPSettings(iterations=4, samples=300, pairwise=pairwise)
+    res = adp.solve_adp(game, st)  # a deliberately rough pair
     nc = res.exact_game.nash_conv(res.x, res.y)
     g = res.exact_game
-    br_a, _ = adp.adp_best_response(game, res.controller, "attacker", adp.ADPSettings(samples=500), iterations=10)
-    br_c, _ = adp.adp_best_response(game, res.attacker, "controller", adp.ADPSettings(samples=500), iterations=10)
+    st = adp.ADPSettings(samples=500, pairwise=pairwise)
+    br_a, _ = adp.adp_best_response(game, res.controller, "attacker", st, iterations=10)
+    br_c, _ = adp.adp_best_response(game, res.attacker, "controller", st, iterations=10)
     ya = br_a.rows(g.taus(), g.attacker_actions)
     xc = br_c.rows(g.taus(), g.controller_actions)
     lower = g.evaluate_pair(res.x, ya).value - g.evaluate_pair(xc, res.y).value
     assert lower <= nc.nash_conv + 1e-9 * abs(nc.value)
-    assert lower >= 0.5 * nc.nash_conv  # the ADP replies find most of the exploitability
+    assert lower > 0
+    if pairwise:  # there the replies find most of the exploitability (per-link only: a quarter, docs/adp.md)
+        assert lower >= 0.5 * nc.nash_conv
 
 
 def test_fixed_seed_reproduces():

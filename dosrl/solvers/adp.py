@@ -49,7 +49,7 @@ from .exact import solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
            "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage", "systematic_distribution",
-           "price_decomposition", "odoni_upper_bound", "random_network_config", "MAX_PARAMETERS",
+           "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS"]
 
 # the tables' size past which the fit is refused (its normal matrix or LSQR's arrays)
@@ -474,7 +474,7 @@ def _one_sided(links: _Links, h: ValueTables, tau: np.ndarray, player: str, oppo
     if player == "controller":
         coef, const, cap, sign = a + D * other, C0 - other @ links.c_a, links.max_tx, -1.0
     else:
-        coef, const, cap, sign = -links.c_a + D * other, C0 + other @ a, links.max_jam, 1.0
+        coef, const, cap, sign = -links.c_a + D * other, C0 + (other * a).sum(1), links.max_jam, 1.0
     # the best subset: up to cap links with the most favourable coefficients
     order = np.argsort(sign * -coef, axis=1, kind="stable")[:, :cap]
     chosen = np.zeros((B, K))
@@ -783,6 +783,28 @@ def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSet
     gain, _, _ = _rvi(links, h, solve_at, replace(settings, pairwise=h.pairwise), rng,
                       game.objective == "average", n, step_fn, t0)
     return reply, gain
+
+
+def simulate_pair(game: NetworkGame, controller, attacker, steps: int = 200, batch: int = 256, burn_in: int = 50,
+                  seed: int = 0) -> tuple[float, float]:
+    """A quick estimate of a pair's average stage cost from ``batch`` chains (policies with the
+    ``sample`` protocol), started at the all-zero state, ``burn_in`` steps dropped. Returns the mean
+    and a standard error across the chains (a rough check beside the Monte Carlo package's
+    estimators, docs/adp.md "Exploitability")."""
+    links = _Links.of(game)
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    tau = np.zeros((batch, game.K), dtype=np.int64)
+    total = np.zeros(batch)
+    for t in range(burn_in + steps):
+        T = controller.sample(torch.from_numpy(tau), gen).numpy()
+        J = attacker.sample(torch.from_numpy(tau), gen).numpy()
+        p = T * np.where(J, links.lam_a, links.lam)
+        tau = np.where(rng.random(tau.shape) < p, 0, np.minimum(tau + 1, game.N - 1))
+        if t >= burn_in:
+            total += T @ links.c_s - J @ links.c_a + links.costs[np.arange(game.K), tau].sum(1)
+    per_chain = total / steps
+    return float(per_chain.mean()), float(per_chain.std(ddof=1) / math.sqrt(batch))
 
 
 def odoni_upper_bound(game: NetworkGame, x: np.ndarray, y: np.ndarray, h1: np.ndarray | None = None,
