@@ -114,9 +114,12 @@ def small_identical(N=8, K=2, max_tx=1):
     return dosrl.make_network_game([PLANT] * K, N=N, lam=0.9, lam_a=0.5, c_s=3.0, c_a=2.0, max_tx=max_tx)
 
 
+SLOW = pytest.mark.slow
+
+
 @pytest.mark.parametrize("game_of", [lambda: small_identical(), lambda: small_identical(N=6, K=3, max_tx=2),
-                                     pytest.param(lambda: hetero(K=2, N=8, max_tx=1, max_jam=1), marks=pytest.mark.slow),
-                                     pytest.param(lambda: hetero(K=3, N=6, max_tx=1, max_jam=1), marks=pytest.mark.slow)])
+                                     pytest.param(lambda: hetero(K=2, N=8, max_tx=1, max_jam=1), marks=SLOW),
+                                     pytest.param(lambda: hetero(K=3, N=6, max_tx=1, max_jam=1), marks=SLOW)])
 def test_adp_against_exact(game_of):
     game = game_of()
     exact = dosrl.solve(game)
@@ -173,7 +176,8 @@ def test_fixed_seed_reproduces():
 
 
 @pytest.mark.parametrize("key,value,needle", [
-    ("iterations", 0, "solver.iterations"), ("samples", 5, "solver.samples"), ("exploration", 1.0, "solver.exploration"),
+    ("iterations", 0, "solver.iterations"), ("samples", 5, "solver.samples"),
+    ("exploration", 1.0, "solver.exploration"),
     ("ridge", 0.0, "solver.ridge"), ("step_size", 1.5, "solver.step_size"), ("pairwise", "yes", "solver.pairwise"),
     ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus")])
 def test_bad_settings_are_refused(key, value, needle):

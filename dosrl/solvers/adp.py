@@ -48,7 +48,8 @@ from ..network_quotient import MAX_QUOTIENT_STATES, quotient
 from .exact import solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
-           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage", "systematic_distribution",
+           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage",
+           "systematic_distribution",
            "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS"]
 
@@ -199,25 +200,18 @@ class ValueTables:
 
 
 # -- stage games ------------------------------------------------------------------------------
-@dataclass(frozen=True)
 class _Links:
-    """The per-link arrays a stage game needs (never the enumerated action lists)."""
+    """The per-link arrays a stage game needs, read from the game (never its enumerated lists);
+    ``costs`` are the state-cost tables ``[K, N]``, ``eta`` the objective's discount."""
 
-    K: int
-    N: int
-    lam: np.ndarray
-    lam_a: np.ndarray
-    c_s: np.ndarray
-    c_a: np.ndarray
-    max_tx: int
-    max_jam: int
-    costs: np.ndarray  # [K, N]
-    eta: float
+    def __init__(self, game: NetworkGame):
+        self.K, self.N, self.max_tx, self.max_jam = game.K, game.N, game.max_tx, game.max_jam
+        self.lam, self.lam_a, self.c_s, self.c_a = game.lam, game.lam_a, game.c_s, game.c_a
+        self.costs, self.eta = game.state_costs, game.eta_objective
 
     @classmethod
     def of(cls, game: NetworkGame) -> _Links:
-        return cls(game.K, game.N, game.lam, game.lam_a, game.c_s, game.c_a, game.max_tx, game.max_jam,
-                   game.state_costs, game.eta_objective)
+        return cls(game)
 
 
 def stage_coefficients(links: _Links, h: ValueTables, tau: np.ndarray):
@@ -537,8 +531,8 @@ def price_decomposition(game: NetworkGame, rounds: int = 3, steps: int = 30) -> 
 
     nu = mu = 0.0
     for _ in range(rounds):
-        nu = bisect(lambda v: float(sizes @ solve_all(v, mu)[1]), game.max_tx)
-        mu = bisect(lambda v: float(sizes @ solve_all(nu, v)[2]), game.max_jam)
+        nu = bisect(lambda v, m=mu: float(sizes @ solve_all(v, m)[1]), game.max_tx)
+        mu = bisect(lambda v, n=nu: float(sizes @ solve_all(n, v)[2]), game.max_jam)
     sols, pt, pa = solve_all(nu, mu)
     u = np.stack([s.relative_values for s in sols])
     return {"nu": nu, "mu": mu, "u": u, "gain": float(sizes @ np.array([s.value for s in sols])),
@@ -675,7 +669,8 @@ def _rvi(links, h, solve_at, settings: ADPSettings, rng, average: bool, iteratio
         # the normalised discounted value of the all-zero state
         gain = ref if average else (1.0 - links.eta) * ref
         resid = float(np.sqrt(np.sum(w / w.sum() * (target - before) ** 2)))
-        history.append({"iteration": it, "gain": gain, "occupation_gain": float(occ), "bellman_residual": resid, "s": time.perf_counter() - t0})
+        history.append({"iteration": it, "gain": gain, "occupation_gain": float(occ), "bellman_residual": resid,
+                        "s": time.perf_counter() - t0})
         if settings.time_limit is not None and time.perf_counter() - t0 > settings.time_limit:
             break
     if n_avg:
@@ -815,7 +810,8 @@ def odoni_upper_bound(game: NetworkGame, x: np.ndarray, y: np.ndarray, h1: np.nd
     discount ``eta < 1``: ``(1 - eta) V(0) <= (1 - eta) h(0) + delta``); symmetrically the
     controller's reply to ``y`` is worth at least ``min_s (T h - h)(s)``. So NashConv ``<=
     max_s (T_x h1 - h1) - min_s (T_y h2 - h2)``; damped value-iteration sweeps from ``h1``, ``h2``
-    (the ADP tables at the states, say) tighten it (the best over the sweeps is kept). Returns the bound and its two sides."""
+    (the ADP tables at the states, say) tighten it (the best over the sweeps is kept). Returns the
+    bound and its two sides."""
     eta = game.eta_objective
     sides = {}
     for player, pol, h, sign in (("attacker", x, h1, 1.0), ("controller", y, h2, -1.0)):
