@@ -212,3 +212,39 @@ def test_random_network_config_is_seeded_and_valid():
     game = dosrl.network.network_from_config({**a, "N": 10}, dict(A=[[1.1]], B=[[1.0]], C=[[1.0]], Q=[[1.0]],
                                                                   R=[[0.5]], W=[[1.0]], U=[[0.1]]), warn=False)
     assert game.K == 5 and len(game.link_groups()) == 5
+
+
+def _cli(tmp_path, *args):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    return subprocess.run([sys.executable, "-m", "dosrl", "game=network", "game.N=6", "solver=adp",
+                           f"hydra.run.dir={tmp_path / 'run'}", *args], capture_output=True, text=True, cwd=tmp_path,
+                          env=env, timeout=300, check=False)
+
+
+def test_cli_writes_the_exact_solver_s_outputs(tmp_path):
+    proc = _cli(tmp_path, "solver.iterations=5", "solver.samples=400")
+    assert proc.returncode == 0, proc.stderr
+    run = tmp_path / "run"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["solver"] == "adp" and summary["method"] == "adp" and summary["complete"]
+    assert summary["nash_conv_upper"] >= summary["nash_conv"] >= 0
+    assert summary["nash_conv_pct"] == pytest.approx(100 * summary["nash_conv"] / summary["value"])
+    for name in ("policy.npz", "policy.pt", "value_tables.npz"):
+        assert (run / name).exists(), name
+    assert np.load(run / "policy.npz")["controller"].shape == (6, 6, 3)
+
+
+@pytest.mark.slow  # a process each (~10 s); settings_from_config's refusals are tested above in-process
+@pytest.mark.parametrize("arg,needle", [("solver.exploration=1.5", "solver.exploration"),
+                                        ("solver.pairwise=maybe", "solver.pairwise")])
+def test_cli_refuses_bad_settings(tmp_path, arg, needle):
+    proc = _cli(tmp_path, arg)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run" / "summary.json").exists()
