@@ -12,8 +12,6 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..checkpoint import atomic_write_npz, save_checkpoint
-from ..errors import ConfigError
-from ..network import NetworkGame
 from ..solvers.adp import odoni_upper_bound, settings_from_config, solve_adp
 from .hydra_config import config_hash, finished, plain, resolved_config, run_dir, task_overrides
 from .kinds import kind_of
@@ -23,9 +21,8 @@ __all__ = ["run_adp"]
 
 
 def run_adp(cfg: DictConfig, game) -> dict:
-    """``solver=adp``: settings validated and the sizes checked before anything is written."""
-    if not isinstance(game, NetworkGame):
-        raise ConfigError("solver=adp plans on a network game's model: use game=network")
+    """``solver=adp``: settings validated, and the game's kind and sizes checked by
+    :func:`~dosrl.solvers.adp.solve_adp`, before anything is written."""
     settings = settings_from_config(plain(cfg.solver))
     out = run_dir()
     fingerprint = config_hash(cfg)

@@ -685,7 +685,7 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
     fits and ``settings.exact_check``, the result also holds policy rows on its states (``x``, ``y``)."""
     settings = settings or ADPSettings()
     if not isinstance(game, NetworkGame):
-        raise ConfigError("solver=adp solves network games (game=network)")
+        raise ConfigError("solver=adp plans on a network game's model: use game=network")
     t0 = time.perf_counter()
     links = _Links.of(game)
     rng = np.random.default_rng(settings.seed)
