@@ -108,6 +108,12 @@ def test_lazy_policy_samples_its_marginals():
         assert s.dtype == torch.bool and s.shape == (20000, 4) and int(s.sum(1).max()) <= cap
         members, probs = pol.distribution(np.array([3, 1, 0, 6]))
         np.testing.assert_allclose(s.double().mean(0).numpy(), probs @ members, atol=0.015)
+    # a full cache mid-call: the states already cached in the batch are still answered, and the
+    # answers are those of a fresh policy's solve
+    small = adp.ADPPolicy(res.controller.stage, "controller", cache_size=3)
+    first, batch = np.array([[3, 1, 0, 6], [0, 0, 0, 0]]), np.array([[3, 1, 0, 6], [1, 2, 3, 4], [5, 5, 5, 5]])
+    small.marginals(first)
+    np.testing.assert_allclose(small.marginals(batch), res.controller.marginals(batch), atol=1e-12)
 
 
 def small_identical(N=8, K=2, max_tx=1):

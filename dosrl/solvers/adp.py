@@ -378,8 +378,8 @@ class ADPPolicy:
             _, xbar, ybar, xd, yd = self.stage.solve(tau[idx])
             marg = xbar if self.player == "controller" else ybar
             dist = xd if self.player == "controller" else yd
-            if len(self._cache) + len(idx) > self.cache_size:
-                self._cache.clear()
+            if len(self._cache) + len(idx) > self.cache_size:  # full: keep only this call's hits
+                self._cache = {k: self._cache[k] for k in keys if k in self._cache}
             for j, i in enumerate(idx):
                 self._cache[keys[i]] = (marg[j], None if dist is None else dist[j])
         return [self._cache[k] for k in keys]
