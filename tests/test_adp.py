@@ -254,3 +254,29 @@ def test_cli_refuses_bad_settings(tmp_path, arg, needle):
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln]
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "run" / "summary.json").exists()
+
+
+def test_the_command_s_simulated_lower_bound_bounds_the_exact_nash_conv():
+    # the branch the command takes past the exact sizes, on a game small enough to judge exactly:
+    # J(x, a') - J(c', y) for the ADP replies, each value by lazy Monte Carlo, agrees with the
+    # replies' exact values and so stays below the exact NashConv of the pair (up to its s.e.)
+    from dosrl.cli.adp import _lower_bound
+
+    game = small_identical(N=8, K=2)
+    res = adp.solve_adp(game, adp.ADPSettings(iterations=1, samples=50))  # a rough pair
+    g = res.exact_game
+    exact = g.nash_conv(res.x, res.y)
+    st = adp.ADPSettings(samples=500, best_response_iterations=10, lower_bound_steps=40_000)
+    out = _lower_bound(game, res, st)
+    br_a, _ = adp.adp_best_response(game, res.controller, "attacker", st, iterations=10)  # the same replies
+    br_c, _ = adp.adp_best_response(game, res.attacker, "controller", st, iterations=10)
+    j_a = g.evaluate_pair(res.x, br_a.rows(g.taus(), g.attacker_actions)).value
+    j_c = g.evaluate_pair(br_c.rows(g.taus(), g.controller_actions), res.y).value
+    for (est, se), truth in zip(out["reply_values"].values(), (j_a, j_c)):
+        assert abs(est - truth) <= 4 * se
+    assert out["value_simulated"] == pytest.approx(exact.value, abs=4 * out["value_simulated_stderr"])
+    assert out["nash_conv_lower"] <= exact.nash_conv + 4 * out["nash_conv_lower_stderr"]
+    (up, _), (down, _) = out["reply_values"]["attacker_reply"], out["reply_values"]["controller_reply"]
+    assert out["nash_conv_lower"] == up - down  # J(x, a') - J(c', y): the attacker's reply raises the cost
+    none = _lower_bound(game, res, adp.ADPSettings(lower_bound_steps=0))
+    assert none["nash_conv_lower"] is None and "lower_bound_steps = 0" in none["bounds"]

@@ -14,3 +14,4 @@ seed: 0                   # >= 0
 exact_check: true         # exact NashConv and Odoni bounds where the product space or quotient fits
 odoni_sweeps: 50          # value-iteration sweeps tightening the Odoni bounds (0..100000)
 best_response_iterations: 30   # adp_best_response's iterations beyond the exact sizes (1..100000)
+lower_bound_steps: 10000   # beyond the exact sizes: Monte Carlo steps per value of the lower bound (0: none)

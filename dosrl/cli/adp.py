@@ -8,11 +8,14 @@ and says which bounds are not available, and ``value_tables.npz`` the fitted tab
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from omegaconf import DictConfig
 
 from ..checkpoint import atomic_write_npz, save_checkpoint
-from ..solvers.adp import odoni_upper_bound, settings_from_config, solve_adp
+from ..montecarlo.lazy import lazy_network_monte_carlo
+from ..solvers.adp import adp_best_response, odoni_upper_bound, settings_from_config, solve_adp
 from .hydra_config import config_hash, finished, plain, resolved_config, run_dir, task_overrides
 from .kinds import kind_of
 from .report import make_summary, write_outputs
@@ -53,17 +56,15 @@ def run_adp(cfg: DictConfig, game) -> dict:
         kind.write_files(out, "adp", target, res.x, res.y, summary)
         report = kind.format_report(summary, target)
     else:
+        lower = _lower_bound(game, res, settings)
         summary = {"solver": "adp", "objective": game.objective, "value": res.value_estimate,
-                   "nash_conv": None, "nash_conv_pct": None, "nash_conv_upper": None, "nash_conv_lower": None,
-                   "bounds": ("not available at this size: exact NashConv and the Odoni bound need the product "
-                              "space or the quotient enumerated; a lower bound needs the values of "
-                              "dosrl.solvers.adp.adp_best_response's replies, estimated by Monte Carlo"),
+                   "nash_conv": None, "nash_conv_pct": None, "nash_conv_upper": None, **lower,
                    "game": "network", "K": game.K, "N": game.N, "max_tx": game.max_tx, "max_jam": game.max_jam,
                    "link_groups": [list(g) for g in game.link_groups()], "solve_s": res.solve_s,
                    "seed": int(cfg.seed), "checkpoint": None, **extra}
         report = (f"dosrl — adp on a network of K = {game.K} plants (N = {game.N}, max_tx = {game.max_tx}, "
                   f"max_jam = {game.max_jam})\n  value estimate           {res.value_estimate:.6g}\n"
-                  f"  NashConv                 not available at this size (see summary.json: bounds)\n"
+                  + _lower_bound_line(lower) +
                   f"  time                     {res.solve_s:.3g} s")
     summary["config_hash"] = fingerprint
     summary["complete"] = True
@@ -71,6 +72,45 @@ def run_adp(cfg: DictConfig, game) -> dict:
     print(report, flush=True)
     print(f"  summary: {out / 'summary.json'}", flush=True)
     return {k: v for k, v in summary.items() if not k.startswith("_")}
+
+
+def _lower_bound(game, res, settings) -> dict:
+    """Beyond the exact sizes: ``J(x, a') - J(c', y)`` for the ADP replies ``a'``, ``c'``
+    (:func:`~dosrl.solvers.adp.adp_best_response`), each value estimated by the lazy network
+    Monte Carlo. Any replies give ``J(x, a') <= J(x, BR(x))`` and ``J(c', y) >= J(BR(y), y)``, so
+    the difference bounds NashConv from below, up to its standard error (docs/adp.md,
+    "Exploitability"). No upper bound is certified at these sizes."""
+    none = {"nash_conv_lower": None, "nash_conv_lower_stderr": None, "nash_conv_lower_pct": None,
+            "value_simulated": None, "value_simulated_stderr": None}
+    if settings.lower_bound_steps == 0:
+        return {**none, "bounds": "none computed (solver.lower_bound_steps = 0); no upper bound is certified "
+                                  "beyond the product space or quotient"}
+    n, seed = settings.best_response_iterations, settings.seed
+    reply_a, _ = adp_best_response(game, res.controller, "attacker", settings, n)
+    reply_c, _ = adp_best_response(game, res.attacker, "controller", settings, n)
+    T, batch = settings.lower_bound_steps, min(100, settings.lower_bound_steps)
+    pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed + i)
+                      for i, (c, a) in enumerate(((res.controller, res.attacker), (res.controller, reply_a),
+                                                  (reply_c, res.attacker))))
+    gap, se = up.avg_cost - down.avg_cost, math.hypot(up.stderr, down.stderr)
+    return {"nash_conv_lower": gap, "nash_conv_lower_stderr": se,
+            "nash_conv_lower_pct": 100.0 * gap / abs(pair.avg_cost) if pair.avg_cost else None,
+            "value_simulated": pair.avg_cost, "value_simulated_stderr": pair.stderr,
+            "reply_values": {"attacker_reply": [up.avg_cost, up.stderr], "controller_reply": [down.avg_cost,
+                                                                                             down.stderr]},
+            "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies, each by Monte Carlo ({T:,} "
+                       f"steps, {batch} environments), a lower bound up to its standard error; no upper bound "
+                       "is certified beyond the product space or quotient")}
+
+
+def _lower_bound_line(lower: dict) -> str:
+    if lower["nash_conv_lower"] is None:
+        return "  NashConv                 not computed at this size (see summary.json: bounds)\n"
+    pct = lower["nash_conv_lower_pct"]
+    return (f"  pair's cost (simulated)  {lower['value_simulated']:.6g} ± {lower['value_simulated_stderr']:.2g}\n"
+            f"  NashConv                 >= {lower['nash_conv_lower']:.4g} ± {lower['nash_conv_lower_stderr']:.2g}"
+            + ("" if pct is None else f" ({pct:.3g}% of the simulated cost)")
+            + "  (lower bound by the ADP replies; no upper bound at this size)\n")
 
 
 def _jsonable(d):

@@ -79,6 +79,7 @@ class ADPSettings:
     exact_check: bool = True  # exact NashConv and Odoni bounds where the product space or quotient fits
     odoni_sweeps: int = 50  # value-iteration sweeps that tighten the Odoni bounds
     best_response_iterations: int = 30  # iterations of adp_best_response (large games)
+    lower_bound_steps: int = 10_000  # measured Monte Carlo steps per value of the lower bound; 0: none
 
 
 def settings_from_config(cfg: dict) -> ADPSettings:
@@ -109,6 +110,7 @@ def settings_from_config(cfg: dict) -> ADPSettings:
         odoni_sweeps=checks.integer("solver.odoni_sweeps", get("odoni_sweeps"), 0, 100_000),
         best_response_iterations=checks.integer("solver.best_response_iterations", get("best_response_iterations"),
                                                 1, 100_000),
+        lower_bound_steps=checks.integer("solver.lower_bound_steps", get("lower_bound_steps"), 0, 10**9),
     )
 
 
