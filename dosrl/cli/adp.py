@@ -9,6 +9,7 @@ and says which bounds are not available, and ``value_tables.npz`` the fitted tab
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from omegaconf import DictConfig
@@ -65,7 +66,8 @@ def run_adp(cfg: DictConfig, game) -> dict:
         report = (f"dosrl — adp on a network of K = {game.K} plants (N = {game.N}, max_tx = {game.max_tx}, "
                   f"max_jam = {game.max_jam})\n  value estimate           {res.value_estimate:.6g}\n"
                   + _lower_bound_line(lower) +
-                  f"  time                     {res.solve_s:.3g} s")
+                  f"  time                     {res.solve_s:.3g} s"
+                  + ("" if lower.get("bound_s") is None else f" (and {lower['bound_s']:.3g} s for the lower bound)"))
     summary["config_hash"] = fingerprint
     summary["complete"] = True
     write_outputs(out, _jsonable(summary))
@@ -85,6 +87,7 @@ def _lower_bound(game, res, settings) -> dict:
     if settings.lower_bound_steps == 0:
         return {**none, "bounds": "none computed (solver.lower_bound_steps = 0); no upper bound is certified "
                                   "beyond the product space or quotient"}
+    t0 = time.perf_counter()
     n, seed = settings.best_response_iterations, settings.seed
     reply_a, _ = adp_best_response(game, res.controller, "attacker", settings, n)
     reply_c, _ = adp_best_response(game, res.attacker, "controller", settings, n)
@@ -96,6 +99,7 @@ def _lower_bound(game, res, settings) -> dict:
     return {"nash_conv_lower": gap, "nash_conv_lower_stderr": se,
             "nash_conv_lower_pct": 100.0 * gap / abs(pair.avg_cost) if pair.avg_cost else None,
             "value_simulated": pair.avg_cost, "value_simulated_stderr": pair.stderr,
+            "bound_s": time.perf_counter() - t0,
             "reply_values": {"attacker_reply": [up.avg_cost, up.stderr], "controller_reply": [down.avg_cost,
                                                                                              down.stderr]},
             "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies, each by Monte Carlo ({T:,} "
