@@ -352,8 +352,11 @@ class NetworkGame(PairAnalysis):
 
     def __repr__(self) -> str:
         obj = self.objective + (f", eta = {self.eta:g}" if self.objective == "discounted" else "")
-        return (f"NetworkGame(K = {self.K}, N = {self.N}: {self.n_states:,} states, max_tx = {self.max_tx}, "
-                f"max_jam = {self.max_jam}, {self.n_controller}x{self.n_attacker} stage games, {obj})")
+        # the action counts by combinatorics: n_controller lists 2^K bitmasks, beyond reach at large K
+        m, n = (sum(math.comb(self.K, k) for k in range(cap + 1)) for cap in (self.max_tx, self.max_jam))
+        states = f"{self.n_states:,}" if self.n_states < 10**12 else f"{self.N}^{self.K} = {float(self.n_states):.3g}"
+        return (f"NetworkGame(K = {self.K}, N = {self.N}: {states} states, max_tx = {self.max_tx}, "
+                f"max_jam = {self.max_jam}, {m:,}x{n:,} stage games, {obj})")
 
 
 def _per_link(name: str, value, K: int, low: float, high: float, **kw) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import subprocess
 import sys
 
@@ -243,3 +244,13 @@ def test_cli_refuses_an_oversized_exact_solve(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "1,000,000 states" in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+def test_a_large_network_prints_without_listing_its_actions():
+    # repr counts the subsets by combinatorics: listing 2^100 bitmasks would never end
+    g = network(f"game.plants=[{','.join(['null'] * 100)}]", "game.N=30", "game.max_tx=20", "game.max_jam=10")
+    text = repr(g)
+    assert "30^100 = 5.15e+147 states" in text
+    assert f"{sum(math.comb(100, k) for k in range(21)):,}x{sum(math.comb(100, k) for k in range(11)):,}" in text
+    small = network("game.N=8")
+    assert f"{small.n_controller}x{small.n_attacker} stage games" in repr(small)  # the enumerated counts agree
