@@ -61,7 +61,7 @@ def atomic_write_npz(path, **arrays) -> None:
 
 
 def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
+    if isinstance(o, np.generic):  # numpy scalars, np.bool_ included
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()

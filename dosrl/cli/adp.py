@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
 from omegaconf import DictConfig
 
 from ..checkpoint import atomic_write_npz, save_checkpoint
@@ -70,7 +69,7 @@ def run_adp(cfg: DictConfig, game) -> dict:
                   + ("" if lower.get("bound_s") is None else f" (and {lower['bound_s']:.3g} s for the lower bound)"))
     summary["config_hash"] = fingerprint
     summary["complete"] = True
-    write_outputs(out, _jsonable(summary))
+    write_outputs(out, summary)
     print(report, flush=True)
     print(f"  summary: {out / 'summary.json'}", flush=True)
     return {k: v for k, v in summary.items() if not k.startswith("_")}
@@ -115,13 +114,3 @@ def _lower_bound_line(lower: dict) -> str:
             f"  NashConv                 >= {lower['nash_conv_lower']:.4g} ± {lower['nash_conv_lower_stderr']:.2g}"
             + ("" if pct is None else f" ({pct:.3g}% of the simulated cost)")
             + "  (lower bound by the ADP replies; no upper bound at this size)\n")
-
-
-def _jsonable(d):
-    if isinstance(d, dict):
-        return {k: (v if k.startswith("_") else _jsonable(v)) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_jsonable(v) for v in d]
-    if isinstance(d, np.generic):
-        return d.item()
-    return d
