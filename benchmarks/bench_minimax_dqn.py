@@ -109,7 +109,7 @@ def cases(args) -> list[tuple[str, str, list[str] | object, float]]:
     if "family" in parts:
         family = draw_family(HELD_OUT_SEED)
         picked = range(len(family)) if args.games is None else [int(g) for g in args.games.split(",")]
-        out += [("family", f"family[{i}] N={family[i].N}", family[i].overrides(), args.budget or 600.0)
+        out += [("family", f"family[{i}] N={family[i].N}", family[i].overrides, args.budget or 600.0)
                 for i in picked]
     if "network" in parts:
         for name in (args.cases or "k3,k4").split(","):
