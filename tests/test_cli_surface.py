@@ -94,6 +94,27 @@ def test_plus_key_outside_a_null_slot_is_refused_in_process():
             check_command_line(bad, "config", multirun=True)
 
 
+@pytest.mark.parametrize("word", ["run", "outputs/2026-12-17/policy.pt", "game.N"])
+def test_a_bare_word_is_not_an_override_in_process(word):
+    # Hydra's grammar raised its own HydraException here ("missing EQUAL"), a traceback
+    from dosrl.cli.command_line import _Refused, check_command_line
+
+    with pytest.raises(_Refused, match="is not an override"):
+        check_command_line([word], "evaluate")
+
+
+def test_a_bare_word_is_one_line_exit_2(tmp_path):
+    proc = run(tmp_path, "outputs/run", module="dosrl.evaluate")  # a run folder, with no checkpoint=
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'outputs/run' is not an override" in lines[0], proc.stderr
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "policy.pt").write_bytes(b"")
+    proc = run(tmp_path, "run", module="dosrl.evaluate")  # a run folder that holds a checkpoint: the hint
+    assert proc.returncode == 2 and proc.stderr.strip().endswith("passed as checkpoint=run/policy.pt"), proc.stderr
+
+
 @pytest.mark.slow
 def test_version_is_dosrl_and_torch():
     import torch

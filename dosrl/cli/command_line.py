@@ -19,6 +19,7 @@ from __future__ import annotations
 import difflib
 import itertools
 import sys
+from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -146,6 +147,16 @@ def _first_value(override) -> str:
         return "null"
 
 
+def _checkpoint_hint(text: str) -> str:
+    """A bare path that names a checkpoint, or a run folder holding one: how to pass it."""
+    path = Path(text)
+    if path.suffix == ".pt":
+        return f"; a checkpoint is passed as checkpoint={text}"
+    if (path / "policy.pt").is_file():
+        return f"; this run's checkpoint is passed as checkpoint={path / 'policy.pt'}"
+    return ""
+
+
 def _refuse(message: str, prog: str):
     print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
     sys.exit(2)
@@ -161,10 +172,12 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
     parsed = []
     for text in overrides:
         try:
-            parsed.append((text, parser.parse_override(text)))
+            # parse_overrides, not parse_override: only the former turns the grammar's own
+            # HydraException (a bare word: "missing EQUAL") into OverrideParseException
+            parsed.append((text, parser.parse_overrides([text])[0]))
         except OverrideParseException:
             raise _Refused(f"{text!r} is not an override: the command takes group=option and key=value "
-                           "(--help lists them)") from None
+                           f"(--help lists them){_checkpoint_hint(text)}") from None
     groups, keys, sweeps, swept = {}, [], {}, []
     for text, o in parsed:
         name = o.key_or_group
