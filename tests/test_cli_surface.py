@@ -94,6 +94,20 @@ def test_plus_key_outside_a_null_slot_is_refused_in_process():
             check_command_line(bad, "config", multirun=True)
 
 
+def test_one_eval_out_for_a_whole_sweep_is_refused():
+    # every job of the sweep would write the same file, the last one winning
+    from dosrl.cli.command_line import _Refused, check_command_line
+
+    for sweep in (["policy=threshold", "eval.T=1000,2000"], ["policy=threshold", "policy.controller=range(1,4)"],
+                  ["policy=threshold,random"]):
+        with pytest.raises(_Refused, match="eval.out=a.json: one file for all"):
+            check_command_line([*sweep, "eval.out=a.json"], "evaluate", multirun=True)
+    for fine in (["eval.T=1000,2000", "eval.out=e/${hydra:job.num}.json"],  # one file per job
+                 ["eval.T=1000,2000", "eval.out=a.json,b.json"],  # swept with the rest
+                 ["eval.T=1000", "eval.out=a.json"]):  # -m with one job
+        check_command_line(["policy=threshold", *fine], "evaluate", multirun=True)
+
+
 @pytest.mark.parametrize("word", ["run", "outputs/2026-12-17/policy.pt", "game.N"])
 def test_a_bare_word_is_not_an_override_in_process(word):
     # Hydra's grammar raised its own HydraException here ("missing EQUAL"), a traceback

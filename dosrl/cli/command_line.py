@@ -228,6 +228,8 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
                 raise _Refused(f"{' '.join(f'{k}={v}' for k, v in job.items())}: "
                                f"{str(exc).strip().splitlines()[0]}") from None
             bases.append((cfg, {g: str(cfg.hydra.runtime.choices.get(g)) for g in _group_names()}))
+        if multirun:
+            _refuse_shared_eval_out(parsed, first)
         for text, kind, path in keys:
             problems = [_check_key(text, kind, path, cfg, choices) for cfg, choices in bases]
             if kind == "force":  # ++key: a key of at least one job
@@ -243,6 +245,31 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
             compose(config_name=config_name, overrides=rest + job)
         except HydraException as exc:
             raise _Refused(str(exc).strip().splitlines()[0]) from None
+
+
+def _refuse_shared_eval_out(parsed: list, first: DictConfig) -> None:
+    """``eval.out`` names one file: every job of a sweep would overwrite the last one's. Refused
+    unless it is swept too or differs per job through an interpolation (``${hydra:job.num}``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    own = [f"{k}={v}" for k, v in (first.hydra.sweeper.get("params") or {}).items()]  # a config's own sweep
+    swept = [o for _, o in parsed if o.is_sweep_override()]
+    swept += [o for o in OverridesParser.create().parse_overrides(own) if o.is_sweep_override()]
+    n_jobs = 1
+    for o in swept:
+        try:
+            n_jobs *= len(list(o.sweep_string_iterator()))
+        except HydraException:  # interval() and glob(): more than one value
+            n_jobs *= 2
+    if n_jobs < 2:
+        return
+    for text, o in parsed:
+        if o.key_or_group == "eval.out" and not o.is_sweep_override() and not o.is_delete() \
+                and o.value() is not None and "${" not in text:
+            raise _Refused(f"{text}: one file for all {n_jobs} jobs of this sweep, each overwriting the last; "
+                           "leave eval.out out (every job writes eval.json in its own run directory), sweep it, "
+                           "or make it per job (eval.out=evals/${hydra:job.num}.json)")
 
 
 def _group_names() -> list[str]:
