@@ -457,12 +457,13 @@ def test_an_old_fitted_checkpoint_resumes_with_algorithm_fitted():
     assert DQNSettings().resume_conflicts(saved) == sorted(FACTORED_KEYS)  # factored: not that run
 
 
-def test_factored_on_a_network_learns_per_pair_and_refuses_a_too_large_one():
+def test_factored_on_a_network_learns_a_table_and_refuses_a_too_large_one():
     from dosrl.config import build_model
 
-    g = build_model(["game=network", "game.plants=[null,null,null]", "game.N=5"], warn=False)[1]
+    g = build_model(["game=network", "game.plants=[null,null,null]", "game.N=5", "game.symmetry=off"],
+                    warn=False)[1]
     learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), DQNSettings(**{**FACTORED, "solve_every": 30_000}))
-    assert len(learner.value.tables) == 3 and not learner.value.exact  # the three pairs of links
+    assert learner.sym is None and learner.value.size == 125  # symmetry = off: the product states
     while learner.env_steps < 90_000:
         learner.update()
     x, y = learner.policy()

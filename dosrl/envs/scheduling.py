@@ -93,6 +93,12 @@ class NetworkKernel:
         self.state_costs = torch.as_tensor(game.state_costs, **to)  # [K, N]
         self.strides = torch.as_tensor([game.N ** (game.K - 1 - k) for k in range(game.K)], device=device)
         self.links = torch.arange(game.K, device=device)
+        # structure a learner may share across (docs/networks.md, "The symmetric quotient"): the
+        # links the user made exchangeable (none with game.symmetry = off), and the link subsets
+        # the action indices stand for
+        self.link_groups = (game.link_groups() if game.symmetry != "off"
+                            else tuple((k,) for k in range(game.K)))
+        self.action_bitmasks = (game.controller_actions, game.attacker_actions)
 
     def enforce(self, state, a_c, a_a):
         return a_c, a_a
@@ -275,12 +281,18 @@ class TransitionSampler:
 
     States are integers ``0..n_states-1``; ``state_shape`` is the shape of the observed
     holding-time vector they index in row-major order (``(N,)`` for one plant, ``(N,) * K`` for
-    a network), so that a function approximator can read per-link features."""
+    a network), so that a function approximator can read per-link features. A network's sampler
+    also says which links are exchangeable (``link_groups``: identical links, unless
+    ``game.symmetry = off``) and which link subsets the action indices poll and jam
+    (``action_bitmasks``): structure, not parameters."""
 
     def __init__(self, env: SchedulingGameEnv):
         kernel, rng, device = env.kernel, env.rng, env.device
         self.n_states = int(env.observation_spec[env.state_key].space.n)
         self.state_shape = tuple(kernel.state_shape)
+        # a network's exchangeable links and what its actions are (NetworkKernel); None for one plant
+        self.link_groups = getattr(kernel, "link_groups", None)
+        self.action_bitmasks = getattr(kernel, "action_bitmasks", None)
         self.n_controller = int(env.action_spec["controller", "action"].space.n)
         self.n_attacker = int(env.action_spec["attacker", "action"].space.n)
         self.device = device

@@ -4,10 +4,13 @@ The learner estimates the game's factored law from the transitions it has observ
 else (:class:`FactoredModel`): which links' packets arrived (link ``k`` arrived when its holding
 time went to 0) in every joint action ``(i, j)``, pooled over the states, since in this family the
 arrival law depends on the actions alone; and the stage cost as ``a(i, j) + sum_k g_k(tau_k')``,
-fitted by least squares on running sums. Its value function is an additive class of embedding
-tables, one per link (``K = 1``) or one per pair of links (``K >= 2``), fitted by weighted
-backfitting where the returned pair goes (its stationary law under the estimate, with a uniform
-floor). Every target is an exact expectation under the estimate, so the sampling noise is
+fitted by least squares on running sums. Its value function is one table over the states it
+sweeps (:class:`TableValue`): every sweep solves the stage game of every state anyway, so a
+table costs less than the sweep, and the per-link-plus-pairwise class it replaced could not hold
+the relative values of deep networks (``docs/learners/minimax_dqn.md``, "Networks"). Where the
+environment declares exchangeable links (:class:`LinkSymmetry`), the states are the sorted
+representatives, the estimates are pooled over the permutations of a group, and the pair is
+symmetric. Every target is an exact expectation under the estimate, so the sampling noise is
 averaged over the whole run, not over a buffer. A held-out share of the transitions estimates a
 second model; the pair the learner returns is the iterate with the smallest Bellman residual
 under it (model-free: no exact quantity). The design and its measurements:
@@ -17,6 +20,7 @@ under it (model-free: no exact quantity). The design and its measurements:
 from __future__ import annotations
 
 import math
+from itertools import combinations_with_replacement
 
 import numpy as np
 import torch
@@ -25,7 +29,7 @@ from .. import matrix_game
 from ..errors import ConfigError
 from .learning import SamplingLearner, exploring_restarts, forced_from_masks, memory_bytes, sample_actions
 
-__all__ = ["FactoredModel", "FactoredMinimaxQ", "PairwiseValue", "check_stage_size", "BYTES_PER_CELL"]
+__all__ = ["FactoredModel", "FactoredMinimaxQ", "TableValue", "LinkSymmetry", "check_stage_size", "BYTES_PER_CELL"]
 
 # the stage matrices of every state (float64) and the batched stage solver's working set, plus the
 # successor table [S, 2^K]: what one sweep holds at once
@@ -39,13 +43,18 @@ DAMPING = 0.5
 MIN_SWEEPS = 4  # arrival patterns are counted densely: 2^K of them per joint action
 
 
-def check_stage_size(S: int, m: int, n: int, K: int) -> None:
+def check_stage_size(S: int, m: int, n: int, K: int, swept: int | None = None) -> None:
     """Refuse, with its size, a game whose per-state stage solve would not fit in half of this
-    machine's memory (every sweep solves the stage game of every state)."""
-    need, have = S * (m * n * BYTES_PER_CELL + 8 * 2 ** min(K, MAX_LINKS)), memory_bytes()
+    machine's memory (every sweep solves the stage game of every state it sweeps: ``swept``
+    sorted states where links are exchangeable, else all ``S``; the pair is played from tables
+    over all ``S``)."""
+    swept = S if swept is None else swept
+    need = swept * (m * n * BYTES_PER_CELL + 8 * 2 ** min(K, MAX_LINKS)) + (0 if swept == S else S * (m + n + 2) * 8)
+    have = memory_bytes()
     if K > MAX_LINKS or need > have // 2:
+        where = f"{S:,} states" if swept == S else f"{swept:,} sorted states of {S:,} states"
         raise ConfigError(f"solver=minimax_dqn, solver.algorithm = factored: its per-state stage solve over "
-                          f"{S:,} states x {m} x {n} actions (K = {K} links) needs about {need / 2**30:.1f} GiB, "
+                          f"{where} x {m} x {n} actions (K = {K} links) needs about {need / 2**30:.1f} GiB, "
                           f"more than half of this machine's {have / 2**30:.1f} GiB"
                           + (f" (and at most {MAX_LINKS} links)" if K > MAX_LINKS else ""))
 
@@ -95,21 +104,28 @@ class FactoredModel:
     def samples(self) -> int:
         return int(self.n_cell.sum())
 
-    def arrival_law(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def arrival_law(self, symmetry: LinkSymmetry | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The arrival patterns seen and their estimated law per cell, ``(patterns [R], q [C, R])``;
-        a cell never played takes the pooled law of all cells."""
-        seen = torch.nonzero(self.counts.sum(0)).squeeze(-1)
+        a cell never played takes the pooled law of all cells. With ``symmetry`` the counts are
+        first averaged over the permutations of exchangeable links."""
+        counts = self.counts if symmetry is None else symmetry.pool_counts(self.counts)
+        seen = torch.nonzero(counts.sum(0)).squeeze(-1)
         if seen.numel() == 0:
             return torch.zeros(1, dtype=torch.int64, device=self.counts.device), torch.ones_like(self.n_cell)[:, None]
-        c = self.counts[:, seen]
+        c = counts[:, seen]
         pooled = c.sum(0) / c.sum()
         tot = c.sum(1, keepdim=True)
         return seen, torch.where(tot > 0, c / tot.clamp(min=1.0), pooled)
 
-    def costs(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def costs(self, symmetry: LinkSymmetry | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Least-squares ``a [C]`` and ``g [K, N]`` of ``cost = a(cell) + sum_k g_k(tau_k')`` on
         every transition seen; holding times never seen are interpolated linearly between those
-        seen (extrapolated by the last slope), cells never played take the mean of those played."""
+        seen (extrapolated by the last slope), cells never played take the mean of those played.
+        With ``symmetry``, averaged over the permutations of exchangeable links."""
+        a, g = self._costs()
+        return (a, g) if symmetry is None else symmetry.pool_costs(a, g, self.n_cell)
+
+    def _costs(self) -> tuple[torch.Tensor, torch.Tensor]:
         K, N, C = self.K, self.N, self.C
         if self.samples == 0:
             return torch.zeros(C, dtype=torch.float64), torch.zeros(K, N, dtype=torch.float64)
@@ -154,44 +170,176 @@ class FactoredModel:
                 getattr(self, k).copy_(v)
 
 
-class PairwiseValue:
-    """``V(s) = sum_b E_b[index_b(s)]``: one embedding table per link (``K = 1``) or per pair of
-    links (``K >= 2``, indexed by ``(tau_k, tau_l)``), fitted by weighted backfitting (block
-    coordinate least squares, exact per block). With ``K <= 2`` the class holds every function
-    of the state; past that it is the per-link-plus-pairwise class, which matches a game whose
-    links interact through the shared channel and jammer."""
+class TableValue:
+    """``V``: one table over the learner's states (product states, or the representatives of
+    :class:`LinkSymmetry`), fitted to its target exactly. Every sweep solves the stage game of
+    every state, so the table is smaller than what a sweep holds; the per-link-plus-pairwise
+    class of tables over ``(tau_k, tau_l)`` it replaced (``K >= 3``) ends at 47% NashConv on
+    K = 3, N = 30 even under the exact model (docs/learners/minimax_dqn.md, "Networks")."""
 
-    def __init__(self, taus: torch.Tensor, N: int):
-        S, K = taus.shape
-        if K == 1:
-            self.index = [taus[:, 0]]
-        else:
-            self.index = [taus[:, k] * N + taus[:, m] for k in range(K) for m in range(k + 1, K)]
-        self.size = N if K == 1 else N * N
-        self.tables = [torch.zeros(self.size, dtype=torch.float64, device=taus.device) for _ in self.index]
-        self.exact = K <= 2
+    exact = True  # the class holds every function of the state
+
+    def __init__(self, n_states: int, device):
+        self.index = [torch.arange(n_states, device=device)]
+        self.size = n_states
+        self.tables = [torch.zeros(n_states, dtype=torch.float64, device=device)]
 
     def __call__(self) -> torch.Tensor:
-        return sum(t[i] for t, i in zip(self.tables, self.index))
+        return self.tables[0][self.index[0]]
 
     def anchor(self) -> None:
-        """Shift the function so that ``V(0) = 0`` (every state reads one entry of each table)."""
-        self.tables[0] = self.tables[0] - sum(float(t[i[0]]) for t, i in zip(self.tables, self.index))
+        """Shift the function so that ``V(0) = 0``."""
+        self.tables[0] = self.tables[0] - float(self.tables[0][self.index[0][0]])
 
     def fit(self, target: torch.Tensor, weight: torch.Tensor, cycles: int) -> None:
-        if self.exact:  # one table holds every function: the fit is the target itself
-            idx = self.index[0]
-            self.tables[0] = torch.zeros_like(self.tables[0]).index_copy_(0, idx, target)
-            return
-        fit = self()
-        for _ in range(cycles):
-            for b, (t, i) in enumerate(zip(self.tables, self.index)):
-                r = target - fit + t[i]
-                w = torch.zeros(self.size, dtype=torch.float64, device=target.device).index_add_(0, i, weight)
-                num = torch.zeros_like(w).index_add_(0, i, weight * r)
-                new = torch.where(w > 0, num / w.clamp(min=1e-300), t)
-                fit = fit + new[i] - t[i]
-                self.tables[b] = new
+        self.tables[0] = torch.zeros_like(self.tables[0]).index_copy_(0, self.index[0], target)
+
+
+class LinkSymmetry:
+    """Exchangeable links, as the environment declares them (the sampler's ``link_groups`` and
+    ``action_bitmasks``: structure, not parameters). Permuting the links of a group maps the
+    game onto itself, so the learner works on the *representatives*, the holding-time vectors
+    sorted (non-decreasing) along each group's links, with actions read as the link subsets at
+    those positions; it pools its estimates over the permutations (:meth:`pool_counts`,
+    :meth:`pool_costs`), spreads each stage strategy evenly over the actions alike at a tie
+    (:meth:`even_at_ties`), and plays at a product state the representative's strategy with its
+    links mapped back (:meth:`expand`): the pair is invariant under every permutation of a group
+    (docs/networks.md, "The symmetric quotient")."""
+
+    def __init__(self, groups, bitmasks, K: int, N: int, device):
+        self.groups = [list(map(int, g)) for g in groups]
+        self.K, self.N, self.device = K, N, device
+        self.masks = [torch.as_tensor(np.asarray(b), dtype=torch.int64, device=device) for b in bitmasks]
+        self.strides = torch.as_tensor([N ** (K - 1 - k) for k in range(K)], device=device)
+        per = [np.array(list(combinations_with_replacement(range(N), len(g))), dtype=np.int64) for g in self.groups]
+        pick = np.indices([len(p) for p in per]).reshape(len(per), -1)  # group 0 slowest: index 0 is all zeros
+        reps = np.empty((pick.shape[1], K), dtype=np.int64)
+        for g, p, i in zip(self.groups, per, pick):
+            reps[:, g] = p[i]
+        self.reps = torch.as_tensor(reps, device=device)
+        codes = (self.reps * self.strides).sum(-1)
+        self._codes, self._order = torch.sort(codes)
+        self.bit = 2 ** torch.arange(K, device=device)
+        self._alike: dict[int, torch.Tensor] = {}
+
+    @staticmethod
+    def groups_of(sampler, K: int):
+        """The exchangeable links the sampler declares, or None where it declares none (one plant,
+        or no two links alike)."""
+        groups = getattr(sampler, "link_groups", None)
+        if K < 2 or groups is None or all(len(g) < 2 for g in groups) or sampler.action_bitmasks is None:
+            return None
+        return groups
+
+    @staticmethod
+    def size(groups, N: int) -> int:
+        """The number of representatives: ``prod_g C(N + |g| - 1, |g|)``."""
+        return math.prod(math.comb(N + len(g) - 1, len(g)) for g in groups)
+
+    @property
+    def n_states(self) -> int:
+        return self.reps.shape[0]
+
+    def sort(self, taus: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(sorted [B, K], source [B, K])``: each group's holding times sorted along its links, and
+        the link each position's holding time came from."""
+        out, src = taus.clone(), torch.arange(self.K, device=self.device).expand_as(taus).clone()
+        for g in self.groups:
+            vals, order = torch.sort(taus[:, g], dim=1, stable=True)
+            out[:, g] = vals
+            src[:, g] = torch.as_tensor(g, device=self.device)[order]
+        return out, src
+
+    def index(self, taus: torch.Tensor) -> torch.Tensor:
+        """The representative of each holding-time vector ``[..., K]`` (any order within groups)."""
+        flat = taus.reshape(-1, self.K)
+        code = (self.sort(flat)[0] * self.strides).sum(-1)
+        return self._order[torch.searchsorted(self._codes, code)].view(taus.shape[:-1])
+
+    # -- pooled estimates ----------------------------------------------------------------------
+    def _orbit_codes(self, *masks: torch.Tensor) -> torch.Tensor:
+        """One label per tuple of link subsets (broadcast bitmasks): tuples share a label when each
+        group has as many links in each combination of the subsets, that is on an orbit of the
+        permutations."""
+        kinds = sum(((m.unsqueeze(-1) & self.bit) > 0).long() << b for b, m in enumerate(masks))  # [..., K]
+        tally = torch.stack([(kinds[..., g] == t).sum(-1) for g in self.groups for t in range(2 ** len(masks))], -1)
+        return torch.unique(tally.reshape(-1, tally.shape[-1]), dim=0, return_inverse=True)[1].view(tally.shape[:-1])
+
+    @staticmethod
+    def _orbit_mean(values: torch.Tensor, label: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """``values`` averaged over the entries of each ``label`` (weighted where the weights are not
+        all zero)."""
+        inv, v = label.reshape(-1), values.reshape(-1)
+        w = torch.ones_like(v) if weight is None else weight.reshape(-1)
+        size = int(inv.max()) + 1
+        tot_w = torch.zeros(size, dtype=v.dtype, device=v.device).index_add_(0, inv, w)
+        tot = torch.zeros_like(tot_w).index_add_(0, inv, w * v)
+        plain = torch.zeros_like(tot_w).index_add_(0, inv, v) / torch.bincount(inv, minlength=size).to(v.dtype)
+        return torch.where(tot_w > 0, tot / tot_w.clamp(min=1e-300), plain)[inv].view(values.shape)
+
+    def pool_counts(self, counts: torch.Tensor) -> torch.Tensor:
+        """``[C, 2^K]`` arrival-pattern counts averaged over the orbits of (polled, jammed, arrived)."""
+        tx, jam = self.masks
+        n = jam.numel()
+        pattern = torch.arange(counts.shape[1], device=self.device)
+        code = self._orbit_codes(tx.view(-1, 1, 1), jam.view(1, -1, 1), pattern.view(1, 1, -1))
+        return self._orbit_mean(counts.view(tx.numel(), n, -1), code).view_as(counts)
+
+    def pool_costs(self, a: torch.Tensor, g: torch.Tensor, n_cell: torch.Tensor):
+        """``a [C]`` averaged over the orbits of the cells (weighted by their counts) and ``g [K, N]``
+        over each group's links (unweighted: the per-link constant the fit leaves free cancels)."""
+        tx, jam = self.masks
+        code = self._orbit_codes(tx.view(-1, 1), jam.view(1, -1))
+        a = self._orbit_mean(a.view(tx.numel(), -1), code, n_cell.view(tx.numel(), -1)).reshape(-1)
+        g = g.clone()
+        for grp in self.groups:
+            g[grp] = g[grp].mean(0)
+        return a, g
+
+    # -- strategies ------------------------------------------------------------------------------
+    def even_at_ties(self, p: torch.Tensor, player: int) -> torch.Tensor:
+        """Each representative's strategy ``p [Q, k]`` averaged over the actions alike there: a
+        permutation of the links of equal holding time within a group fixes the state and maps
+        its stage game onto itself, so the average is again an equilibrium strategy."""
+        if player not in self._alike:
+            reps, mask = self.reps, self.masks[player]
+            # the block of each link: the first link of its group with the same holding time
+            block = torch.arange(self.K, device=self.device).expand_as(reps).clone()
+            for g in self.groups:
+                same = reps[:, g].unsqueeze(-1) == reps[:, g].unsqueeze(-2)  # [Q, |g|, |g|]
+                block[:, g] = torch.as_tensor(g, device=self.device)[same.long().argmax(-1)]
+            member = ((mask.unsqueeze(-1) & self.bit) > 0).long()  # [k, K]
+            per_block = torch.einsum("ak,qkb->qab", member, torch.nn.functional.one_hot(block, self.K))
+            state = torch.arange(len(reps), device=self.device).view(-1, 1, 1).expand(-1, mask.numel(), 1)
+            key = torch.cat([state, per_block], -1).reshape(-1, self.K + 1)
+            self._alike[player] = torch.unique(key, dim=0, return_inverse=True)[1].view(p.shape)
+        return self._orbit_mean(p, self._alike[player])
+
+    def product_map(self, product_taus: torch.Tensor) -> None:
+        """Prepare :meth:`expand` for the product states ``product_taus [S, K]``: each one's
+        representative, and where each of its actions goes there."""
+        sorted_taus, src = self.sort(product_taus)
+        self.product_rep = self._order[torch.searchsorted(self._codes, (sorted_taus * self.strides).sum(-1))]
+        perms, self.product_perm = torch.unique(src, dim=0, return_inverse=True)  # [P, K]: position -> link
+        self.inverse = []
+        for mask in self.masks:
+            # a representative's action (positions) as the product state's (links), then inverted
+            bits = ((mask.unsqueeze(-1) & self.bit) > 0).long()  # [k, K]
+            mapped = (bits.unsqueeze(0) << perms.unsqueeze(1)).sum(-1)  # [P, k] product bitmasks
+            lookup = torch.full((2 ** self.K,), -1, dtype=torch.int64, device=self.device)
+            lookup[mask] = torch.arange(mask.numel(), device=self.device)
+            to_product = lookup[mapped]
+            self.inverse.append(torch.argsort(to_product, dim=1))  # product action -> representative's
+
+    def expand(self, p: torch.Tensor, player: int) -> torch.Tensor:
+        """A representatives' strategy table ``[Q, k]`` over the product states ``[S, k]``."""
+        return p[self.product_rep].gather(1, self.inverse[player][self.product_perm])
+
+    def expand_stage(self, Q: torch.Tensor) -> torch.Tensor:
+        """Stage matrices ``[Q, m, n]`` over the product states ``[S, m, n]``."""
+        rows = Q[self.product_rep]
+        rows = rows.gather(1, self.inverse[0][self.product_perm].unsqueeze(-1).expand_as(rows))
+        return rows.gather(2, self.inverse[1][self.product_perm].unsqueeze(1).expand_as(rows))
 
 
 class FactoredMinimaxQ(SamplingLearner):
@@ -206,26 +354,53 @@ class FactoredMinimaxQ(SamplingLearner):
         s = self.settings
         self.forced = forced_from_masks(*self.sampler.masks())
         K = len(self.state_shape)
-        check_stage_size(S, m, n, K)
         self.coding = coding(self.state_shape, self.device)
         self.K, self.N = K, self.coding.N
-        self.all_taus = self.coding.taus(torch.arange(S, device=self.device)).view(S, K)
+        groups = LinkSymmetry.groups_of(self.sampler, K)
+        check_stage_size(S, m, n, K, None if groups is None else LinkSymmetry.size(groups, self.N))
+        self.product_taus = self.coding.taus(torch.arange(S, device=self.device)).view(S, K)
+        self.sym = None if groups is None else LinkSymmetry(groups, self.sampler.action_bitmasks, K, self.N,
+                                                             self.device)
+        if self.sym is None:  # the learner's states are the sampler's
+            self.all_taus = self.product_taus
+        else:  # the representatives
+            self.all_taus = self.sym.reps
+            self.sym.product_map(self.product_taus)
+        S_learn = self.all_taus.shape[0]
         self.model = FactoredModel(K, self.N, m * n, self.device)
         self.held_out = FactoredModel(K, self.N, m * n, self.device)
-        self.value = PairwiseValue(self.all_taus, self.N)
+        self.value = TableValue(S_learn, self.device)
         self.best_tables = [t.clone() for t in self.value.tables]
         self.best_residual = math.inf
         self.tau = torch.randint(0, S, (s.n_envs,), generator=self.gen, device=self.device)
-        self.x = torch.full((S, m), 1.0 / m, dtype=torch.float64, device=self.device)
-        self.y = torch.full((S, n), 1.0 / n, dtype=torch.float64, device=self.device)
-        self.weight = torch.full((S,), 1.0 / S, dtype=torch.float64, device=self.device)
+        self.x = torch.full((S_learn, m), 1.0 / m, dtype=torch.float64, device=self.device)
+        self.y = torch.full((S_learn, n), 1.0 / n, dtype=torch.float64, device=self.device)
+        self._play()
+        self.weight = torch.full((S_learn,), 1.0 / S_learn, dtype=torch.float64, device=self.device)
         self.mu = self.weight.clone()
         self.rho = float("nan")
-        self.Q = None
-        self.grad_steps = 0  # backfitting cycles (the training loop reports them as gradient steps)
+        self.grad_steps = 0  # fits of the value (the training loop reports them as gradient steps)
         self.target_updates = 0  # refreshes: model estimate, sweeps, the best-pair choice
         self.next_refresh = s.solve_every
         self.last_residual = float("nan")
+
+    def _play(self) -> None:
+        """The behaviour pair over the sampler's states (the learner's own where they are the same)."""
+        if self.sym is None:
+            self.play_x, self.play_y = self.x, self.y
+        else:
+            self.play_x, self.play_y = self.sym.expand(self.x, 0), self.sym.expand(self.y, 1)
+
+    def _product(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return (x, y) if self.sym is None else (self.sym.expand(x, 0), self.sym.expand(y, 1))
+
+    def _solve(self, Q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every state's stage game solved; on representatives each strategy spread evenly over
+        the actions alike at a tie (:meth:`LinkSymmetry.even_at_ties`)."""
+        val, x, y = matrix_game.solve_stage(Q, self.forced)
+        if self.sym is not None:
+            x, y = self.sym.even_at_ties(x, 0), self.sym.even_at_ties(y, 1)
+        return val, x, y
 
     # -- the estimate's Bellman operator ---------------------------------------------------------
     def _successors(self, patterns: torch.Tensor) -> torch.Tensor:
@@ -233,13 +408,13 @@ class FactoredMinimaxQ(SamplingLearner):
         grown = (self.all_taus + 1).clamp(max=self.N - 1)
         arrive = (patterns.unsqueeze(-1) >> torch.arange(self.K, device=self.device)) & 1  # [R, K]
         nxt = torch.where(arrive.bool().unsqueeze(0), 0, grown.unsqueeze(1))  # [S, R, K]
-        return (nxt * self.coding.strides).sum(-1)
+        return (nxt * self.coding.strides).sum(-1) if self.sym is None else self.sym.index(nxt)
 
     def operator(self, model: FactoredModel):
         """``Q(V) [S, m, n]`` under ``model``: ``a(i, j) + sum_r q(r | i, j) (g + V)(s'(s, r))``,
         with ``eta`` on the value (the discounted variant)."""
-        patterns, q = model.arrival_law()
-        a, g = model.costs()
+        patterns, q = model.arrival_law(self.sym)
+        a, g = model.costs(self.sym)
         nxt = self._successors(patterns)
         state_cost = g[torch.arange(self.K, device=self.device), self.all_taus].sum(-1)  # [S]
         _, m, n = self.shape
@@ -265,22 +440,23 @@ class FactoredMinimaxQ(SamplingLearner):
         estimated from every transition so far, weighted where the pair goes; then the best-pair
         rule on the held-out transitions."""
         s = self.settings
-        S = self.shape[0]
+        S = self.value.size  # the states swept
         apply, nxt, q = self.operator(self.model)
         V = self.value()
         for _ in range(self.sweeps_per_refresh):
-            Vq, x, y = matrix_game.solve_stage(apply(V), self.forced)
+            Vq, x, y = self._solve(apply(V))
             rho = float(self.weight @ (Vq - V))
             self.value.fit(V + DAMPING * (Vq - rho - V), self.weight, s.backfit_cycles)
             self.value.anchor()  # relative values: V(0) = 0 pins the level (and the discounted variant's)
-            self.grad_steps += s.backfit_cycles if not self.value.exact else 1
+            self.grad_steps += 1
             V_new = self.value()
             step = V_new - V
             V = V_new
-            # the iterate has settled (for the classes that hold every function: span(T V - V) is this)
+            # the iterate has settled (the table holds every function: span(T V - V) is this)
             if float(step.max() - step.min()) <= s.tolerance * max(abs(rho), 1e-12):
                 break
         self.x, self.y, self.rho = x, y, rho
+        self._play()
         self.mu = mu = self._stationary(nxt, q, x, y)
         self.weight = (1.0 - s.uniform_weight) * mu + s.uniform_weight / S
         self._choose_best()
@@ -290,9 +466,9 @@ class FactoredMinimaxQ(SamplingLearner):
     def sweeps_per_refresh(self) -> int:
         """``solver.sweeps``, or fewer on a large state space: at most about one stage solve per
         env step sampled since the last refresh (``solve_every / S`` sweeps, at least
-        ``MIN_SWEEPS``), so that solving does not starve sampling; the sweeps carry on from
-        where the last refresh left ``V``."""
-        return max(MIN_SWEEPS, min(self.settings.sweeps, self.settings.solve_every // self.shape[0]))
+        ``MIN_SWEEPS``, ``S`` the states swept), so that solving does not starve sampling; the
+        sweeps carry on from where the last refresh left ``V``."""
+        return max(MIN_SWEEPS, min(self.settings.sweeps, self.settings.solve_every // self.value.size))
 
     def held_out_residual(self, tables: list[torch.Tensor]) -> float:
         """The Bellman residual of the value ``tables`` under the model of the held-out
@@ -303,7 +479,7 @@ class FactoredMinimaxQ(SamplingLearner):
             return math.inf
         apply, _, _ = self.operator(self.held_out)
         V = sum(t[i] for t, i in zip(tables, self.value.index))
-        diff = matrix_game.solve_stage(apply(V), self.forced)[0] - V
+        diff = self._solve(apply(V))[0] - V
         rho = float(self.mu @ diff)
         return float(self.mu @ (diff - rho).abs()) / max(abs(rho), 1e-12)
 
@@ -320,11 +496,13 @@ class FactoredMinimaxQ(SamplingLearner):
             self.best_residual = best
             apply, _, _ = self.operator(self.model)
             V = sum(t[i] for t, i in zip(self.best_tables, self.value.index))
-            _, bx, by = matrix_game.solve_stage(apply(V), self.forced)
+            _, bx, by = self._solve(apply(V))
             self._returned = (bx, by)
 
     # -- the Learner protocol --------------------------------------------------------------------
     def returned_pair(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The returned pair over the learner's states (the representatives, where links are
+        exchangeable)."""
         return getattr(self, "_returned", (self.x, self.y))
 
     def policy(self) -> tuple[np.ndarray, np.ndarray]:
@@ -332,17 +510,17 @@ class FactoredMinimaxQ(SamplingLearner):
             # a run shorter than solve_every has no solved iterate yet: solve once on what it saw
             # (else it would return its initial pair and a NaN estimate)
             self.refresh()
-        x, y = self.returned_pair()
+        x, y = self._product(*self.returned_pair())
         return x.cpu().numpy().copy(), y.cpu().numpy().copy()
 
     def tables(self):
-        x, y = self.returned_pair()
-        return None, x, y
+        return None, *self._product(*self.returned_pair())
 
     def stage_values(self) -> np.ndarray:
         apply, _, _ = self.operator(self.model)
         V = sum(t[i] for t, i in zip(self.best_tables, self.value.index))
-        return (apply(V) - (self.rho if math.isfinite(self.rho) else 0.0)).cpu().numpy()
+        Q = apply(V) - (self.rho if math.isfinite(self.rho) else 0.0)
+        return (Q if self.sym is None else self.sym.expand_stage(Q)).cpu().numpy()
 
     @property
     def value_estimate(self) -> float:
@@ -360,10 +538,11 @@ class FactoredMinimaxQ(SamplingLearner):
         eps = self.epsilon()
         tau = self.tau
         rows = torch.arange(tau.shape[0], device=self.device)  # the strategies of the states in play only
-        a_c, a_a = sample_actions(self.x[tau], rows, eps, self.gen), sample_actions(self.y[tau], rows, eps, self.gen)
+        a_c = sample_actions(self.play_x[tau], rows, eps, self.gen)
+        a_a = sample_actions(self.play_y[tau], rows, eps, self.gen)
         tau_next, cost, a_c, a_a = self.sampler.step(tau, a_c, a_a)
         cell = a_c * n + a_a
-        taus, taus_next = self.all_taus[tau], self.all_taus[tau_next]
+        taus, taus_next = self.product_taus[tau], self.product_taus[tau_next]
         held = torch.rand(tau.shape, generator=self.gen, device=self.device, dtype=torch.float64) < s.holdout
         self.model.observe(taus[~held], cell[~held], taus_next[~held], cost[~held])
         self.held_out.observe(taus[held], cell[held], taus_next[held], cost[held])
@@ -397,6 +576,7 @@ class FactoredMinimaxQ(SamplingLearner):
         self.value.tables = [to(t) for t in state["tables"]]
         self.best_tables = [to(t) for t in state["best_tables"]]
         self.x, self.y = (to(t) for t in state["behaviour"])
+        self._play()
         self._returned = tuple(to(t) for t in state["returned"])
         self.weight, self.mu = to(state["weight"]), to(state["mu"])
         for k in ("rho", "best_residual", "last_residual"):
