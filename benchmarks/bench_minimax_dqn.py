@@ -7,7 +7,9 @@ Parts (``--parts``, comma-separated):
   budget (``solver.time_limit`` of conf/solver/minimax_dqn.yaml); target <= 1% on every run;
 * ``family``: the held-out large-N family (benchmarks/large_n_family.py, seed 2026), 600 s;
   target <= 2% on >= 6 of 8 and never worse at the end than at half the budget by > 1 point;
-* ``network``: K = 3, N = 30, max_tx = 1 and K = 4, N = 30, max_tx = 2, 600 s; target <= 3%;
+* ``network``: K = 3, N = 30, max_tx = 1 and K = 4, N = 30, max_tx = 2, 600 s; target <= 3%. The
+  links are identical: the environment declares them exchangeable, the factored learner shares
+  across them, and a symmetric pair is judged on the symmetric quotient (checked, never forced);
 * ``hetero``: a seeded draw of heterogeneous K = 3 networks (5 games, N = 30), 600 s; target
   <= 3% on >= 4 of 5.
 
@@ -42,6 +44,9 @@ from benchmarks.large_n_family import HELD_OUT_SEED, draw_family  # noqa: E402
 from dosrl.config import build_model  # noqa: E402
 from dosrl.envs import SchedulingGameEnv  # noqa: E402
 from dosrl.evaluate import nash_conv  # noqa: E402
+from dosrl.game import SchedulingGame  # noqa: E402
+from dosrl.network import NetworkGame  # noqa: E402
+from dosrl.network_quotient import QuotientNetworkGame, quotient  # noqa: E402
 from dosrl.solvers.exact import solve  # noqa: E402
 from dosrl.solvers.minimax_dqn import MinimaxDQN  # noqa: E402
 
@@ -76,10 +81,28 @@ def hetero_overrides(seed: int, count: int = 5, K: int = 3, N: int = 30) -> list
     return games
 
 
-def run(game, value: float, budget: float, points: int, seed: int, changes: dict) -> tuple[list, list, int]:
-    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times."""
+def judge(game, x: np.ndarray, y: np.ndarray) -> tuple[float, str]:
+    """The exact NashConv of a pair over ``game``'s product states, and where it was judged: on the
+    symmetric quotient (dosrl.network_quotient) when the game has one and the pair is invariant
+    under every permutation of identical links (checked: the quotient's expansion of the pair's
+    rows at the representatives must give the pair back, to 1e-12), else on the product space. A
+    pair that is not symmetric is never symmetrised here."""
+    reduced = quotient(game) if isinstance(game, NetworkGame) else game
+    if isinstance(reduced, QuotientNetworkGame):
+        rows = np.ravel_multi_index(tuple(reduced.taus().T), reduced.state_shape)
+        xq, yq = x[rows], y[rows]
+        off = max(np.abs(reduced.expand(xq, "controller") - x).max(), np.abs(reduced.expand(yq, "attacker") - y).max())
+        if off <= 1e-12:  # rounding of the averages at ties, no more
+            return reduced.nash_conv(xq, yq)["nash_conv"], "quotient"
+        game = reduced.product()
+    return nash_conv(game, x, y)["nash_conv"], "product"
+
+
+def run(game, value: float, budget: float, points: int, seed: int, changes: dict) -> tuple[list, list, int, list]:
+    """Train for ``budget`` seconds; the exact NashConv / J~ at ``points`` evenly spaced times, and
+    where each was judged (:func:`judge`)."""
     learner = MinimaxDQN(SchedulingGameEnv(game, seed=seed + 1), default_settings("minimax_dqn", seed, changes))
-    times, rel, trained = [], [], 0.0
+    times, rel, where, trained = [], [], [], 0.0
     for k in range(1, points + 1):
         t0 = time.perf_counter()
         while trained + time.perf_counter() - t0 < budget * k / points:
@@ -87,8 +110,10 @@ def run(game, value: float, budget: float, points: int, seed: int, changes: dict
         trained += time.perf_counter() - t0
         x, y = learner.policy()
         times.append(trained)
-        rel.append(nash_conv(game, x, y)["nash_conv"] / value)
-    return times, rel, learner.env_steps
+        nc, on = judge(game, x, y)
+        rel.append(nc / value)
+        where.append(on)
+    return times, rel, learner.env_steps, where
 
 
 def seeds_of(text: str) -> list[int]:
@@ -165,19 +190,17 @@ def main() -> None:
     for part, label, overrides, budget in cases(args):
         game = game_of(overrides)
         value = solve(game).value  # a network's on its symmetric quotient where it has one: the game's value
-        if part in ("network", "hetero"):
-            # the pair is judged on the product space, where the learner's pair lives (the
-            # quotient's NashConv of a product pair takes minutes at K = 3, N = 30)
-            game = game_of([*overrides, "game.symmetry=off"])
+        # a network's environment declares its identical links (game.symmetry = auto), which the
+        # factored learner shares across; its pair is judged on the quotient only if symmetric
         for seed in (seeds_of(args.seeds) if part == "paper" else [0]):
-            times, rel, steps = run(game, value, budget, args.points, seed, changes)
+            times, rel, steps, where = run(game, value, budget, args.points, seed, changes)
             hit = rel[-1] <= TARGETS[part]
             trail = ", ".join(f"{100 * v:.3f}%" for v in rel)
             print(f"{part:8s} {label:28s} seed {seed}: NashConv/J~ at {', '.join(f'{t:.0f}' for t in times)} s: "
-                  f"{trail} (target {100 * TARGETS[part]:.0f}%){'' if hit else '  <- missed'}; {steps:.3g} env steps",
-                  flush=True)
+                  f"{trail} (target {100 * TARGETS[part]:.0f}%){'' if hit else '  <- missed'}; {steps:.3g} env steps"
+                  + ("" if isinstance(game, SchedulingGame) else f"; judged on the {where[-1]}"), flush=True)
             rows.append({"part": part, "case": label, "seed": seed, "budget_s": budget, "times": times,
-                         "nash_conv": rel, "env_steps": steps, "met": hit})
+                         "nash_conv": rel, "env_steps": steps, "met": hit, "judged_on": where})
     for part in dict.fromkeys(r["part"] for r in rows):
         mine = [r for r in rows if r["part"] == part]
         print(f"{part}: {sum(r['met'] for r in mine)} of {len(mine)} at or below {100 * TARGETS[part]:.0f}%")
