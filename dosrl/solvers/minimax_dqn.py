@@ -2,8 +2,9 @@
 
 ``solver.algorithm`` picks the learner: ``factored`` (the default,
 :class:`~dosrl.solvers.minimax_dqn_factored.FactoredMinimaxQ`: a factored model estimated from
-the observed transitions, exact expected targets, an additive pairwise value class fitted where
-the pair goes, the best pair kept by a held-out Bellman residual) or ``fitted``
+the observed transitions, exact expected targets, a value table over the states swept (the
+sorted representatives where the environment declares identical links), the best pair kept by a
+held-out Bellman residual) or ``fitted``
 (:class:`FittedMinimaxDQN`, below); :func:`MinimaxDQN` builds the one it names.
 
 The fitted algorithm: one network maps features of the holding time to the whole ``m x n`` stage matrix
@@ -70,7 +71,7 @@ class DQNSettings(LearnerSettings):
     (a test keeps the two equal)."""
 
     variant: str = "average"
-    algorithm: str = "factored"  # factored: model estimate, exact targets, pairwise class | fitted: the network below
+    algorithm: str = "factored"  # factored: model estimate, exact targets, value table | fitted: the network below
     eta: float = 1.0 - 1e-8
     steps: int = 8_000_000  # env steps (all parallel environments)
     n_envs: int = 1024
@@ -100,7 +101,7 @@ class DQNSettings(LearnerSettings):
     solve_every: int = 200_000  # env steps between refreshes (model estimate, sweeps, best-pair choice)
     sweeps: int = 3000  # at most this many projected value-iteration sweeps per refresh ...
     tolerance: float = 1e-8  # ... stopping once a sweep moves V by a span <= tolerance * |rho|
-    backfit_cycles: int = 4  # backfitting cycles per sweep (the pairwise class, K >= 3)
+    backfit_cycles: int = 4  # checked, no longer read (the pairwise class it fitted was replaced by a table)
     holdout: float = 0.1  # share of the transitions kept out of the model, for the best-pair rule
     uniform_weight: float = 0.1  # uniform share of the fit's weights; the rest: the pair's stationary law
     seed: int = 0
