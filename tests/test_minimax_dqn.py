@@ -531,3 +531,113 @@ def test_a_run_shorter_than_solve_every_still_returns_a_solved_pair(easy_game):
     assert learner.target_updates == 1 and math.isfinite(learner.value_estimate)
     exact = solve_stationary(easy_game).value
     assert nash_conv(easy_game, x, y)["nash_conv"] <= 0.05 * exact
+
+
+# -- identical links: the environment declares them, the factored learner shares across them -----
+
+def _network(*overrides):
+    from dosrl.config import build_model
+
+    return build_model(["game=network", "game.plants=[null,null,null]", "game.N=5", *overrides], warn=False)[1]
+
+
+def test_the_sampler_declares_identical_links_and_its_actions(easy_game):
+    sampler = SchedulingGameEnv(_network()).transition_sampler()
+    assert sampler.link_groups == ((0, 1, 2),)
+    assert [list(b) for b in sampler.action_bitmasks] == [[0, 1, 2, 4], [0, 1, 2, 4]]  # max_tx = max_jam = 1
+    assert SchedulingGameEnv(_network("game.symmetry=off")).transition_sampler().link_groups == ((0,), (1,), (2,))
+    assert SchedulingGameEnv(_network("game.lam=[0.9,0.95,0.9]")).transition_sampler().link_groups == ((0, 2), (1,))
+    assert SchedulingGameEnv(easy_game).transition_sampler().link_groups is None  # one plant
+
+
+def _permuted(g, perm):
+    """``(state map [S], controller action map [m], attacker action map [n])`` of a link
+    permutation: link k's holding time and membership move to link perm[k]."""
+    taus = g.taus()
+    moved = np.empty_like(taus)
+    moved[:, perm] = taus
+    states = np.ravel_multi_index(tuple(moved.T), g.state_shape)
+    maps = []
+    for masks in (g.controller_actions, g.attacker_actions):
+        bits = (masks[:, None] >> np.arange(g.K)) & 1
+        new = (bits << np.asarray(perm)[None, :]).sum(1)
+        maps.append(np.searchsorted(masks, new))
+    return states, maps[0], maps[1]
+
+
+def test_identical_links_give_a_symmetric_pair_from_pooled_estimates():
+    """The learner sweeps the C(5 + 2, 3) = 35 sorted states, and the pair it plays and returns
+    is invariant under every permutation of the links (checked on the product states, against
+    permutations built here from the game's own bitmasks); it learns the game."""
+    from itertools import permutations
+
+    g = _network()
+    learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), DQNSettings(**{**FACTORED, "solve_every": 30_000}))
+    assert learner.sym is not None and learner.value.size == 35
+    while learner.env_steps < 90_000:
+        learner.update()
+    x, y = learner.policy()
+    assert x.shape == (125, g.n_controller) and np.allclose(x.sum(1), 1.0)
+    for perm in permutations(range(3)):
+        states, ac, aa = _permuted(g, list(perm))
+        np.testing.assert_allclose(x[states][:, ac], x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(y[states][:, aa], y, rtol=0, atol=1e-12)
+    assert nash_conv(g, x, y)["nash_conv"] <= 0.02 * solve(g).value
+    # the estimates are tallies of the sampled transitions, pooled only when read
+    assert learner.model.samples + learner.held_out.samples == learner.env_steps
+    _, q = learner.model.arrival_law(learner.sym)
+    torch.testing.assert_close(q.sum(1), torch.ones(q.shape[0], dtype=torch.float64))
+
+
+def test_pooling_averages_over_the_orbits_of_the_link_permutations():
+    """Hand-made counts on two identical links (actions: none, link 0, link 1): polling link 0
+    with link 0 arriving is the mirror of polling link 1 with link 1 arriving, so both read the
+    mean of the two; a cell's total is kept where its mirror has the same total."""
+    from dosrl.solvers.minimax_dqn_factored import LinkSymmetry
+
+    sym = LinkSymmetry(((0, 1),), (np.array([0, 1, 2]), np.array([0, 1, 2])), K=2, N=4, device="cpu")
+    assert sym.n_states == 10 and LinkSymmetry.size(((0, 1),), 4) == 10
+    counts = torch.zeros(9, 4, dtype=torch.float64)  # cells (i, j) -> i * 3 + j; patterns: arrival bitmasks
+    counts[3, 1], counts[3, 0] = 30.0, 10.0  # poll link 0, no jam: arrived 30 of 40
+    counts[6, 2], counts[6, 0] = 10.0, 30.0  # poll link 1, no jam: arrived 10 of 40
+    pooled = sym.pool_counts(counts)
+    assert pooled[3, 1] == pooled[6, 2] == 20.0 and pooled[3, 0] == pooled[6, 0] == 20.0
+    assert pooled[3, 2] == pooled[6, 1] == 0.0  # an unpolled link never arrives
+    f64 = dict(dtype=torch.float64)
+    a, g = sym.pool_costs(torch.tensor([0.0, 1, 3, 10, 7, 8, 20, 9, 6], **f64),
+                          torch.tensor([[0.0, 1, 2, 3], [2, 3, 4, 5]], **f64), torch.ones(9, **f64))
+    assert a[3] == a[6] == 15.0 and a[1] == a[2] == 2.0 and a[4] == a[8] == 6.5
+    torch.testing.assert_close(g, torch.tensor([[1.0, 2, 3, 4], [1, 2, 3, 4]], **f64))
+
+
+def test_the_symmetric_learner_reproduces_resumes_and_its_best_pair_rule_uses_no_exact_quantity(monkeypatch):
+    import dosrl.evaluate
+    import dosrl.network_quotient
+    import dosrl.solvers.exact
+
+    g = _network()
+    settings = DQNSettings(**{**FACTORED, "solve_every": 30_000})
+    runs = []
+    for steps in (60_000, 60_000, 30_000):
+        learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), settings)
+        while learner.env_steps < steps:
+            learner.update()
+        runs.append(learner)
+    resumed = MinimaxDQN(SchedulingGameEnv(g, seed=5), settings)
+    resumed.load_state_dict(runs[2].state_dict())  # a checkpoint at half-way, continued
+    while resumed.env_steps < 60_000:
+        resumed.update()
+    (xa, ya) = runs[0].policy()
+    for other in (runs[1], resumed):
+        xb, yb = other.policy()
+        assert (xa == xb).all() and (ya == yb).all() and runs[0].value_estimate == other.value_estimate
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the best-pair rule called an exact quantity")
+
+    for mod, name in [(dosrl.solvers.exact, "solve"), (dosrl.solvers.exact, "solve_network"),
+                      (dosrl.evaluate, "nash_conv"), (dosrl.network_quotient, "quotient")]:
+        monkeypatch.setattr(mod, name, refuse)
+    learner = runs[0]
+    learner.refresh()
+    assert learner.best_residual == learner.held_out_residual(learner.best_tables)
