@@ -1,5 +1,6 @@
 # Minimax-Q for large games and networks. algorithm: factored (default) estimates the factored law
-# from the observed transitions and fits an additive pairwise value class to exact expected targets;
+# from the observed transitions and iterates a value table (over the sorted states where the environment
+# declares identical links) on exact expected targets;
 # fitted is neural fitted minimax-Q iteration with Retrace(lambda) targets (TorchRL parts), whose
 # settings are n_envs .. level_fraction. See docs/learners/minimax_dqn.md.
 name: minimax_dqn
@@ -32,7 +33,7 @@ level_fraction: 0.0     # opt-in (0: off; 0.125 in the large-N benchmark): share
 solve_every: 200000     # factored: env steps between refreshes (model estimate, value sweeps, best-pair choice)
 sweeps: 3000            # factored: at most this many projected value-iteration sweeps per refresh ...
 tolerance: 1.0e-8       # factored: ... stopping once a sweep moves V by a span <= tolerance * |rho|
-backfit_cycles: 4       # factored: backfitting cycles per sweep of the pairwise value class (K >= 3 links)
+backfit_cycles: 4       # factored: checked, no longer read (the pairwise value class it fitted is now a table)
 holdout: 0.1            # factored: share of the transitions kept out of the model, for the held-out Bellman residual
 uniform_weight: 0.1     # factored: uniform share of the fit's weights; the rest is the pair's stationary law
 seed: 0
