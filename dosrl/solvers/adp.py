@@ -44,14 +44,15 @@ from .. import checks, matrix_game
 from ..errors import ConfigError
 from ..game import SchedulingGame
 from ..network import NetworkGame
-from ..network_quotient import MAX_QUOTIENT_STATES, quotient
-from .exact import solve_stationary
+from ..network_quotient import MAX_QUOTIENT_STATES, QuotientNetworkGame, quotient
+from .exact import quotient_stage, solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
            "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage",
            "systematic_distribution",
            "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
-           "MAX_STAGE_CELLS", "MAX_EXACT_ROWS"]
+           "MAX_STAGE_CELLS", "MAX_EXACT_ROWS", "VALUE_CLASSES",
+           "ranked_stage_matrix", "value_tables_for", "exact_rows"]
 
 # the tables' size past which the fit is refused (its normal matrix or LSQR's arrays)
 MAX_PARAMETERS = 2_000_000
@@ -60,6 +61,7 @@ MAX_STAGE_CELLS = 20_000
 # policy rows on every enumerable state (product or quotient): at most this many S (m + n) cells
 MAX_EXACT_ROWS = 40_000_000
 LP_CHUNK = 256  # states per block-diagonal HiGHS call
+VALUE_CLASSES = ("auto", "links", "ranks")
 
 
 @dataclass(frozen=True)
@@ -70,7 +72,7 @@ class ADPSettings:
     samples: int = 5000  # states whose targets are computed per iteration
     steps: int = 5  # simulated steps per chain per iteration (occupation samples)
     exploration: float = 0.2  # the uniform share of the samples
-    ridge: float = 1e-6  # towards the previous tables, relative to the (unit) total weight
+    ridge: float = 1e-4  # towards the previous tables, relative to the (unit) total weight
     step_size: float = 0.5  # tables <- (1 - a) old + a fitted
     pairwise: bool = True
     relative_weights: bool = True  # weights divided by the squared state cost (heavy tails)
@@ -80,6 +82,7 @@ class ADPSettings:
     odoni_sweeps: int = 50  # value-iteration sweeps that tighten the Odoni bounds
     best_response_iterations: int = 30  # iterations of adp_best_response (large games)
     lower_bound_steps: int = 10_000  # measured Monte Carlo steps per value of the lower bound; 0: none
+    value_class: str = "auto"  # links | ranks | auto (ranks where a group has two links and the stage enumerates)
 
 
 def settings_from_config(cfg: dict) -> ADPSettings:
@@ -111,53 +114,79 @@ def settings_from_config(cfg: dict) -> ADPSettings:
         best_response_iterations=checks.integer("solver.best_response_iterations", get("best_response_iterations"),
                                                 1, 100_000),
         lower_bound_steps=checks.integer("solver.lower_bound_steps", get("lower_bound_steps"), 0, 10**9),
+        value_class=checks.choice("solver.value_class", get("value_class"), VALUE_CLASSES),
     )
 
 
 # -- the value class --------------------------------------------------------------------------
 @dataclass
 class ValueTables:
-    """``h(tau) = sum_k v[gid_k, tau_k] + sum_{k<l} w(k, l; tau_k, tau_l)``, one flat parameter
-    vector ``theta``: the per-group tables ``[G, N]`` first, then one block per unordered pair of
-    groups that has a pair of links (``N x N``; symmetric, ``N (N + 1) / 2`` entries, within a group)."""
+    """``h(tau) = sum_k v[slot_k, tau_k] + sum_{k<l} w(k, l; tau_k, tau_l)``, one flat parameter
+    vector ``theta``: the per-slot tables ``[G, N]`` first, then one block per unordered pair of
+    slots that has a pair of links (``N x N``; symmetric, ``N (N + 1) / 2`` entries, within a slot).
+
+    A slot is a link's group (``ranked = False``) or its group and rank (``ranked = True``: the
+    order statistics of each group, docs/adp.md "Value class"). Ranked tables read ``tau`` sorted
+    within each group, so every link is its own slot and ``h`` is still invariant under permuting a
+    group's links; with groups of one link the two classes coincide."""
 
     K: int
     N: int
     gid: np.ndarray  # [K] each link's group
     pairwise: bool
     theta: np.ndarray = field(default=None)
+    ranked: bool = False
 
     def __post_init__(self):
-        G, N = int(self.gid.max()) + 1, self.N
+        self.gid = np.asarray(self.gid, dtype=np.int64)
+        # a ranked table's slots: every link position of the group-sorted vector
+        self.slot = np.arange(self.K, dtype=np.int64) if self.ranked else self.gid
+        self.groups = [np.flatnonzero(self.gid == g) for g in range(int(self.gid.max()) + 1)]
+        G, N = int(self.slot.max()) + 1, self.N
         self.G = G
         offset = G * N
         self.pair_offset = {}
         if self.pairwise:
-            sizes = np.bincount(self.gid, minlength=G)
+            sizes = np.bincount(self.slot, minlength=G)
             for g in range(G):
                 for h in range(g, G):
                     if g < h or sizes[g] >= 2:
                         self.pair_offset[(g, h)] = offset
-                        offset += N * N  # a same-group table keeps N x N slots, symmetric by indexing
+                        offset += N * N  # a same-slot table keeps N x N slots, symmetric by indexing
         self.n_params = offset
         if self.n_params > MAX_PARAMETERS:
-            raise ConfigError(f"solver.pairwise = true with K = {self.K}, N = {N} and {G} groups of links needs "
+            raise ConfigError(f"solver.pairwise = true with K = {self.K}, N = {N} and {G} "
+                              f"{'ranked slots' if self.ranked else 'groups'} of links needs "
                               f"{self.n_params:,} value parameters (more than {MAX_PARAMETERS:,}); use "
-                              "solver.pairwise=false")
+                              "solver.pairwise=false" + (" or solver.value_class=links" if self.ranked else ""))
         if self.theta is None:
             self.theta = np.zeros(self.n_params)
         k, l = np.triu_indices(self.K, 1) if self.pairwise else (np.zeros(0, int), np.zeros(0, int))
         self.pk, self.pl = k, l
         if self.pairwise:
-            g, h = self.gid[k], self.gid[l]
-            swap = g > h  # orient each pair's table as (smaller group, larger group)
+            g, h = self.slot[k], self.slot[l]
+            swap = g > h  # orient each pair's table as (smaller slot, larger slot)
             self.pk, self.pl = np.where(swap, l, k), np.where(swap, k, l)
-            self.same = self.gid[self.pk] == self.gid[self.pl]
+            self.same = self.slot[self.pk] == self.slot[self.pl]
             self.poff = np.array([self.pair_offset[(min(a, b), max(a, b))] for a, b in zip(g, h)], dtype=np.int64)
 
     @property
     def v(self) -> np.ndarray:
         return self.theta[:self.G * self.N].reshape(self.G, self.N)
+
+    def set_unary(self, u: np.ndarray) -> None:
+        """Per-group tables ``u [groups, N]`` as the unary part (every rank of a group gets its group's)."""
+        self.v[:] = np.asarray(u)[self.gid] if self.ranked else u
+
+    def canonical(self, tau: np.ndarray) -> np.ndarray:
+        """``tau`` as the tables read it: sorted within each group (ranked), else as it is."""
+        if not self.ranked:
+            return tau
+        out = tau.copy()
+        for g in self.groups:
+            if len(g) > 1:
+                out[..., g] = np.sort(tau[..., g], axis=-1)
+        return out
 
     def _pair_index(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Parameter index of the pair tables at ``(tau_pk, tau_pl) = (a, b)`` (``[..., P]``)."""
@@ -166,24 +195,26 @@ class ValueTables:
         return self.poff + lo * self.N + hi
 
     def unary(self, tau: np.ndarray) -> np.ndarray:
-        """``[B, K]``: each link's table at its holding time."""
-        return self.v[self.gid, tau]
+        """``[B, K]``: each link's table at its holding time (an unranked class's additive part)."""
+        return self.v[self.slot, tau]
 
     def pair(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """``[B, P]``: the pair tables at holding times ``a``, ``b`` of the pairs' links."""
         return self.theta[self._pair_index(a, b)]
 
     def __call__(self, tau: np.ndarray) -> np.ndarray:
-        tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
-        out = self.unary(tau).sum(1)
+        tau = self.canonical(np.atleast_2d(np.asarray(tau, dtype=np.int64)))
+        flat = tau.reshape(-1, self.K)
+        out = self.unary(flat).sum(1)
         if self.pairwise and len(self.pk):
-            out = out + self.pair(tau[:, self.pk], tau[:, self.pl]).sum(1)
-        return out
+            out = out + self.pair(flat[:, self.pk], flat[:, self.pl]).sum(1)
+        return out.reshape(tau.shape[:-1])
 
     def design(self, tau: np.ndarray) -> sp.csr_array:
         """The one-hot features ``[B, n_params]`` (h = design @ theta)."""
+        tau = self.canonical(tau)
         B = len(tau)
-        cols = [self.gid[None, :] * self.N + tau]
+        cols = [self.slot[None, :] * self.N + tau]
         if self.pairwise and len(self.pk):
             cols.append(self._pair_index(tau[:, self.pk], tau[:, self.pl]))
         cols = np.concatenate(cols, 1)
@@ -192,13 +223,15 @@ class ValueTables:
 
     def fit(self, tau: np.ndarray, target: np.ndarray, weight: np.ndarray, ridge: float) -> np.ndarray:
         """``argmin sum_b w_b (h(tau_b) - t_b)^2 + ridge |theta - theta_old|^2`` (exact: sparse
-        normal equations, a direct factorisation)."""
+        normal equations, a direct factorisation). The matrix is symmetric, so its ordering is
+        taken on ``A + A'``: at K = 4, N = 30 with ranked pair tables (5,520 parameters) the
+        factorisation takes 0.1 s instead of COLAMD's 0.6 s."""
         X = self.design(tau)
         A = (X.T @ sp.diags_array(weight) @ X + ridge * sp.eye_array(self.n_params)).tocsc()
         rhs = X.T @ (weight * target) + ridge * self.theta
         from scipy.sparse.linalg import spsolve
 
-        return spsolve(A, rhs)
+        return spsolve(A, rhs, permc_spec="MMD_AT_PLUS_A")
 
 
 # -- stage games ------------------------------------------------------------------------------
@@ -305,6 +338,39 @@ def _stage_matrix(C0, alpha, beta, members_c, members_a, links):
     return Q
 
 
+def ranked_stage_matrix(links: _Links, h: ValueTables, tau: np.ndarray, members_c: np.ndarray,
+                        members_a: np.ndarray, law: np.ndarray | None = None) -> np.ndarray:
+    """``Q [B, m, n]`` for any value class, by enumerating the arrival sets: ``Q(i, j) = act(i, j)
+    + sum_r P_ij(r) (c + eta h)(tau_r)``, ``tau_r`` the state reached when exactly the links of
+    ``r`` arrive (``r`` runs over ``members_c``: only polled links arrive). Ranked tables need it:
+    the order statistics after a step depend on which links arrived jointly, so the expectation does
+    not split over links. ``law`` is :func:`_arrival_law`'s ``[m, n, R]`` (computed if None)."""
+    tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
+    law = _arrival_law(links, members_c, members_a) if law is None else law
+    plus = np.minimum(tau + 1, links.N - 1)
+    nxt = np.where(members_c[None], 0, plus[:, None, :])  # [B, R, K]
+    ahead = links.costs[np.arange(links.K), nxt].sum(-1) + links.eta * h(nxt)  # [B, R]
+    act = (members_c @ links.c_s)[:, None] - (members_a @ links.c_a)[None, :]
+    return act[None] + np.einsum("ijr,br->bij", law, ahead)
+
+
+def _arrival_law(links: _Links, members_c: np.ndarray, members_a: np.ndarray) -> np.ndarray:
+    """``[m, n, R]``: the probability that exactly the links of ``members_c[r]`` arrive under each
+    action pair (independent links; the game's own ``outcome_probs`` on these lists)."""
+    p = members_c[:, None, :] * np.where(members_a[None], links.lam_a, links.lam)  # [m, n, K]
+    arrive = members_c[None, None]  # [1, 1, R, K]
+    return np.prod(np.where(arrive, p[:, :, None, :], 1.0 - p[:, :, None, :]), axis=-1)
+
+
+def _stage_of(links: _Links, h: ValueTables, tau: np.ndarray, members_c, members_a, law=None) -> np.ndarray:
+    """The stage matrices ``[B, m, n]`` of ``h`` at ``tau`` over the subset lists (ranked tables by
+    enumeration, else from the per-link and pairwise coefficients)."""
+    if h.ranked:
+        return ranked_stage_matrix(links, h, tau, members_c, members_a, law)
+    C0, alpha, beta = stage_coefficients(links, h, tau)
+    return _stage_matrix(C0, alpha, beta, members_c, members_a, links)
+
+
 def systematic_distribution(x: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
     """Subsets of at most ``cap`` links whose inclusion probabilities are exactly ``x [K]``
     (``0 <= x <= 1``, ``sum x <= cap``): systematic sampling. Lay the links' intervals of length
@@ -340,16 +406,18 @@ class _StageSolver:
     def __init__(self, links: _Links, h: ValueTables, members_c=None, members_a=None):
         self.links, self.h = links, h
         self.members_c, self.members_a = members_c, members_a
-        self.enumerate = h.pairwise and len(h.pk) > 0
+        self.enumerate = h.ranked or (h.pairwise and len(h.pk) > 0)
+        self.law = _arrival_law(links, members_c, members_a) if h.ranked else None
 
     def solve(self, tau: np.ndarray):
         """``(value [B], xbar [B, K], ybar [B, K], xdist, ydist)``: the marginals, and where the
         subsets are enumerated the distributions over them (else None)."""
         tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
-        C0, alpha, beta = stage_coefficients(self.links, self.h, tau)
         if self.enumerate:
-            v, x, y, _ = enumerated_stage(C0, alpha, beta, self.members_c, self.members_a, self.links)
+            Q = _stage_of(self.links, self.h, tau, self.members_c, self.members_a, self.law)
+            v, x, y = (t.numpy() for t in matrix_game.solve(torch.from_numpy(Q)))
             return v, x @ self.members_c, y @ self.members_a, x, y
+        C0, alpha, beta = stage_coefficients(self.links, self.h, tau)
         v, x, y = compact_stage(self.links, C0, alpha)
         return v, x, y, None, None
 
@@ -451,11 +519,10 @@ class BestResponsePolicy(ADPPolicy):
 def _one_sided(links: _Links, h: ValueTables, tau: np.ndarray, player: str, opponent, members=None):
     """The best reply's stage at states ``tau``: value ``[B]`` and its subset ``[B, K]`` (0/1)."""
     tau = np.atleast_2d(np.asarray(tau, dtype=np.int64))
-    C0, alpha, beta = stage_coefficients(links, h, tau)
     B, K = tau.shape
-    if beta is not None:  # pairwise: the full matrix against the opponent's distribution over its list
+    if h.ranked or (h.pairwise and len(h.pk)):  # the full matrix against the opponent's distribution
         members_c, members_a = members
-        Q = _stage_matrix(C0, alpha, beta, members_c, members_a, links)
+        Q = _stage_of(links, h, tau, members_c, members_a)
         pow2 = np.int64(1) << np.arange(K, dtype=np.int64)
         if player == "controller":
             q = np.einsum("bij,bj->bi", Q, opponent.rows(tau, members_a.astype(np.int64) @ pow2))
@@ -464,6 +531,7 @@ def _one_sided(links: _Links, h: ValueTables, tau: np.ndarray, player: str, oppo
         own = members_c if player == "controller" else members_a
         pick = q.argmin(1) if player == "controller" else q.argmax(1)
         return q[np.arange(B), pick], own[pick].astype(float)
+    C0, alpha, _ = stage_coefficients(links, h, tau)
     other = opponent.marginals(tau)
     a = links.c_s + links.lam * alpha
     D = -(links.lam - links.lam_a) * alpha
@@ -571,17 +639,37 @@ def _groups_index(game: NetworkGame) -> np.ndarray:
     return gid
 
 
-def _subset_lists(game: NetworkGame, pairwise: bool):
-    """The subset lists a pairwise stage game enumerates (the game's own action lists), refused
-    with their size past :data:`MAX_STAGE_CELLS`; None for an additive value."""
-    if not pairwise or game.K < 2:
+def _stage_cells(game: NetworkGame) -> tuple[int, int]:
+    return tuple(sum(math.comb(game.K, i) for i in range(c + 1)) for c in (game.max_tx, game.max_jam))
+
+
+def _subset_lists(game: NetworkGame, enumerate_: bool, ranked: bool = False):
+    """The subset lists an enumerated stage game (pairwise or ranked tables) reads (the game's own
+    action lists), refused with their size past :data:`MAX_STAGE_CELLS`; None for an additive value."""
+    if not enumerate_ or (game.K < 2 and not ranked):
         return None, None
-    m, n = (sum(math.comb(game.K, i) for i in range(c + 1)) for c in (game.max_tx, game.max_jam))
+    m, n = _stage_cells(game)
     if m * n > MAX_STAGE_CELLS:
-        raise ConfigError(f"solver.pairwise = true enumerates the stage games' subsets: {m:,} x {n:,} = {m * n:,} "
+        key = "solver.value_class = ranks" if ranked else "solver.pairwise = true"
+        raise ConfigError(f"{key} enumerates the stage games' subsets: {m:,} x {n:,} = {m * n:,} "
                           f"cells per state at K = {game.K}, max_tx = {game.max_tx}, max_jam = {game.max_jam} "
-                          f"(at most {MAX_STAGE_CELLS:,}); use solver.pairwise=false")
+                          f"(at most {MAX_STAGE_CELLS:,}); use "
+                          + ("solver.value_class=links and solver.pairwise=false" if ranked
+                             else "solver.pairwise=false"))
     return game.transmits(), game.jams()
+
+
+def value_tables_for(game: NetworkGame, settings: ADPSettings) -> ValueTables:
+    """Empty tables of the settings' class on ``game``. ``value_class = auto`` takes the ranked
+    class where some group has two links or more and the stage games can be enumerated (pairwise
+    settings and at most :data:`MAX_STAGE_CELLS` cells), the per-link class otherwise (docs/adp.md
+    "Value class")."""
+    gid = _groups_index(game)
+    ranked = settings.value_class == "ranks"
+    if settings.value_class == "auto":
+        m, n = _stage_cells(game)
+        ranked = settings.pairwise and bool(np.bincount(gid).max() >= 2) and m * n <= MAX_STAGE_CELLS
+    return ValueTables(game.K, game.N, gid, settings.pairwise and game.K >= 2, ranked=ranked)
 
 
 def _exact_target(game: NetworkGame):
@@ -691,11 +779,10 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
     t0 = time.perf_counter()
     links = _Links.of(game)
     rng = np.random.default_rng(settings.seed)
-    members_c, members_a = _subset_lists(game, settings.pairwise)
-    gid = _groups_index(game)
-    h = ValueTables(game.K, game.N, gid, settings.pairwise and game.K >= 2)
+    h = value_tables_for(game, settings)
+    members_c, members_a = _subset_lists(game, settings.pairwise or h.ranked, h.ranked)
     prices = price_decomposition(game)
-    h.v[:] = prices["u"]
+    h.set_unary(prices["u"])
     stage = _StageSolver(links, h, members_c, members_a)
 
     def solve_at(tau):
@@ -713,31 +800,45 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
     if settings.exact_check:
         target = _exact_target(game)
         if target is not None:
-            tau = target.taus()
             res.exact_game = target
-            res.x = _rows(res.controller, tau, target.controller_actions)
-            res.y = _rows(res.attacker, tau, target.attacker_actions)
+            res.x, res.y = exact_rows(target, h)
     res.solve_s = time.perf_counter() - t0
     return res
 
 
-def _rows(policy: ADPPolicy, tau: np.ndarray, masks: np.ndarray, chunk: int = 4096) -> np.ndarray:
-    out = np.empty((len(tau), len(masks)))
-    for lo in range(0, len(tau), chunk):
-        out[lo:lo + chunk] = policy.rows(tau[lo:lo + chunk], masks)
-        policy._cache.clear()  # the rows hold them now
-    return out
+def exact_rows(target: NetworkGame, h: ValueTables, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Policy rows ``x [S, m]``, ``y [S, n]`` on every state of ``target`` (the product space or
+    the quotient): an equilibrium of each state's stage game under ``h``, the games of
+    :class:`ADPPolicy` built from the target's own factored law (``Q_s = c + sum_r p(r) (c + eta
+    h)(n(s, r))``) and solved for all states at once; on the quotient reduced at ties
+    (:func:`dosrl.solvers.exact.quotient_stage`), which gives the symmetric equilibrium. Where a
+    stage game has several equilibria these may be other ones than the lazy policy's (the same
+    values)."""
+    nxt, cost = target.next_states, target.state_cost
+    hq = h(target.taus())
+    ahead = cost[nxt] + target.eta_objective * hq[nxt]  # [S, R]
+    if isinstance(target, QuotientNetworkGame):
+        _, x, y = quotient_stage(target, ahead)
+        return x, y
+    S = target.n_states
+    x, y = np.empty((S, target.n_controller)), np.empty((S, target.n_attacker))
+    probs, act = target.outcome_probs, target.action_cost
+    for lo in range(0, S, chunk):
+        Q = act[None] + np.einsum("ijr,sr->sij", probs, ahead[lo:lo + chunk])
+        _, xs, ys = matrix_game.solve(torch.from_numpy(Q))
+        x[lo:lo + chunk], y[lo:lo + chunk] = xs.numpy(), ys.numpy()
+    return x, y
 
 
 def policies_from_tables(game: NetworkGame, tables) -> tuple[ADPPolicy, ADPPolicy]:
     """The lazy pair of a run's ``value_tables.npz`` (a path or its loaded arrays) on ``game``."""
     data = np.load(tables) if not isinstance(tables, dict) else tables
     h = ValueTables(int(data["K"]), int(data["N"]), np.asarray(data["gid"]), bool(data["pairwise"]),
-                    np.asarray(data["theta"], dtype=np.float64))
+                    np.asarray(data["theta"], dtype=np.float64), ranked=bool(data.get("ranked", False)))
     if (h.K, h.N) != (game.K, game.N) or not np.array_equal(h.gid, _groups_index(game)):
         raise ConfigError(f"these value tables are for K = {h.K}, N = {h.N} and link groups {h.gid.tolist()}, "
                           f"not this game's (K = {game.K}, N = {game.N})")
-    members_c, members_a = _subset_lists(game, h.pairwise)
+    members_c, members_a = _subset_lists(game, h.pairwise or h.ranked, h.ranked)
     stage = _StageSolver(_Links.of(game), h, members_c, members_a)
     return ADPPolicy(stage, "controller"), ADPPolicy(stage, "attacker")
 
@@ -755,14 +856,15 @@ def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSet
     t0 = time.perf_counter()
     links = _Links.of(game)
     rng = np.random.default_rng(settings.seed + 1)
-    members_c, members_a = _subset_lists(game, settings.pairwise)
+    if isinstance(getattr(opponent, "stage", None), _StageSolver):  # the equilibrium's tables: a close start
+        o = opponent.stage.h
+        h = ValueTables(o.K, o.N, o.gid, o.pairwise, o.theta.copy(), ranked=o.ranked)
+    else:
+        h = value_tables_for(game, settings)
+        h.set_unary(price_decomposition(game)["u"])
+    members_c, members_a = _subset_lists(game, h.pairwise or h.ranked, h.ranked)
     own = (members_c, members_a)
     gen = torch.Generator().manual_seed(settings.seed + 1)
-    h = ValueTables(game.K, game.N, _groups_index(game), settings.pairwise and game.K >= 2)
-    if isinstance(getattr(opponent, "stage", None), _StageSolver):
-        h.theta = opponent.stage.h.theta.copy()  # the equilibrium's tables: a close start
-    else:
-        h.v[:] = price_decomposition(game)["u"]
     reply = BestResponsePolicy(links, h, player, opponent, own)
 
     def solve_at(tau):
