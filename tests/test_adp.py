@@ -50,6 +50,41 @@ def test_stage_matrix_is_the_exact_expectation(pairwise):
                                                rel=1e-12, abs=1e-9)
 
 
+@pytest.mark.parametrize("pairwise", [False, True])
+def test_ranked_stage_matrix_is_the_exact_expectation(pairwise):
+    # ranked tables (order statistics within groups): the enumerated stage matrix against the sum
+    # over all 2^K arrival sets of the tables evaluated at each successor
+    game = hetero()
+    rng = np.random.default_rng(2)
+    h = adp.ValueTables(game.K, game.N, np.array([0, 0, 0, 1]), pairwise, ranked=True)
+    h.theta = rng.normal(size=h.n_params) * 3
+    tau = rng.integers(0, game.N, (3, game.K))
+    links = adp._Links.of(game)
+    Q = adp.ranked_stage_matrix(links, h, tau, game.transmits(), game.jams())
+    for b in range(3):
+        for i, j in [(0, 0), (3, 1), (7, 5), (len(game.transmits()) - 1, len(game.jams()) - 1)]:
+            assert Q[b, i, j] == pytest.approx(brute_expectation(game, h, tau[b], game.transmits()[i], game.jams()[j]),
+                                               rel=1e-12, abs=1e-9)
+
+
+def test_ranked_tables_are_symmetric_and_reduce_to_per_link_ones():
+    rng = np.random.default_rng(4)
+    h = adp.ValueTables(4, 6, np.array([0, 0, 0, 1]), True, ranked=True)
+    h.theta = rng.normal(size=h.n_params)
+    taus = np.array([list(p) + [3] for p in itertools.permutations([0, 2, 5])])
+    assert np.ptp(h(taus)) < 1e-12  # invariant under permuting a group's links
+    assert abs(h(np.array([[0, 2, 5, 3]]))[0] - h(np.array([[0, 2, 5, 4]]))[0]) > 1e-6  # not under other changes
+    # rank r's table reads the r-th smallest holding time of the group
+    x = h.design(np.array([[5, 0, 2, 3]])).toarray()[0]
+    assert x[0 * 6 + 0] == x[1 * 6 + 2] == x[2 * 6 + 5] == 1 and x[0 * 6 + 5] == 0
+    # groups of one link: the ranked class is the per-link class
+    a = adp.ValueTables(3, 5, np.arange(3), True, ranked=True)
+    b = adp.ValueTables(3, 5, np.arange(3), True)
+    a.theta = b.theta = rng.normal(size=b.n_params)
+    t = rng.integers(0, 5, (20, 3))
+    np.testing.assert_allclose(a(t), b(t), rtol=0, atol=1e-12)
+
+
 def test_symmetric_pair_table_within_a_group():
     h = adp.ValueTables(3, 5, np.zeros(3, dtype=np.int64), True)
     h.theta = np.random.default_rng(0).normal(size=h.n_params)
@@ -142,6 +177,25 @@ def test_adp_against_exact(game_of):
     assert up["controller_lower"] <= nc.controller_best_response + 1e-9 * exact.value
 
 
+def test_exact_rows_are_equilibria_of_the_lazy_policy_s_stage_games():
+    # the vectorised rows on the product space and on the quotient solve the same stage games as
+    # the lazy policy: each row pair is unexploitable in the stage matrix built independently
+    for game, st in ((hetero(K=3, N=5, max_tx=2, max_jam=1), adp.ADPSettings(iterations=3, samples=300)),
+                     (small_identical(N=6, K=3, max_tx=2), adp.ADPSettings(iterations=3, samples=300))):
+        res = adp.solve_adp(game, st)
+        g = res.exact_game
+        taus = g.taus()
+        links = adp._Links.of(game)
+        Q = adp._stage_of(links, res.h, taus, game.transmits(), game.jams())
+        # the target's own action lists are the game's (bitmasks in increasing order)
+        np.testing.assert_array_equal(g.controller_actions, game.controller_actions)
+        v_lazy = adp._StageSolver(links, res.h, game.transmits(), game.jams()).solve(taus)[0]
+        gap_c = np.einsum("si,sij->sj", res.x, Q).max(1) - v_lazy  # the jammer's gain against x
+        gap_a = v_lazy - np.einsum("sij,sj->si", Q, res.y).min(1)  # the controller's against y
+        scale = np.abs(v_lazy).max()
+        assert np.abs(gap_c).max() <= 1e-7 * scale and np.abs(gap_a).max() <= 1e-7 * scale
+
+
 def test_odoni_bound_of_an_equilibrium_and_of_a_bad_pair():
     game = hetero(K=2, N=8, max_tx=1, max_jam=1)
     sol = dosrl.solve(game)
@@ -185,7 +239,7 @@ def test_fixed_seed_reproduces():
     ("iterations", 0, "solver.iterations"), ("samples", 5, "solver.samples"),
     ("exploration", 1.0, "solver.exploration"),
     ("ridge", 0.0, "solver.ridge"), ("step_size", 1.5, "solver.step_size"), ("pairwise", "yes", "solver.pairwise"),
-    ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus")])
+    ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus"), ("value_class", "pairs", "solver.value_class")])
 def test_bad_settings_are_refused(key, value, needle):
     with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
         adp.settings_from_config({"name": "adp", key: value})
@@ -210,6 +264,19 @@ def test_large_games_build_lazily():
                                                               c_a=2.0, warn=False))
     assert relaxed["nu"] == 0 and 100 * relaxed["p_transmit"][0] > 10  # the cap binds: without it, more
     assert adp._exact_target(game) is None
+
+
+def test_prices_do_not_escalate_where_both_caps_bind():
+    # K = 100 identical paper plants, 20 channels, 10 jams: alternating the two bisections ran both
+    # prices up to nu = 3.5e7 (five times the largest state cost); nested, both caps hold with
+    # prices below the largest state cost
+    plants = [dosrl.make_system(A=[[1.2, 1], [0, 1]], B=[[1], [2]], C=[[1, 1]], Q=np.eye(2), R=[[1]], W=np.eye(2),
+                                U=[[1]])] * 100
+    game = dosrl.make_network_game(plants, N=30, max_tx=20, max_jam=10, warn=False)
+    pr = adp.price_decomposition(game)
+    assert 100 * pr["p_transmit"][0] <= 20 + 1e-9 and 100 * pr["p_attack"][0] <= 10 + 1e-9
+    assert 0 < pr["nu"] < game.state_costs.max() and pr["mu"] < game.state_costs.max()
+    assert pr["lagrangian"] == pytest.approx(pr["gain"] - 20 * pr["nu"] + 10 * pr["mu"])
 
 
 def test_random_network_config_is_seeded_and_valid():

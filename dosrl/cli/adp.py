@@ -36,7 +36,8 @@ def run_adp(cfg: DictConfig, game) -> dict:
     extra = {"method": "adp", "value_estimate": res.value_estimate, "iterations": res.iterations,
              "prices": res.prices, "adp_history": res.history[-1] if res.history else None}
     tables = out / "value_tables.npz"
-    atomic_write_npz(tables, theta=res.h.theta, gid=res.h.gid, K=res.h.K, N=res.h.N, pairwise=res.h.pairwise)
+    atomic_write_npz(tables, theta=res.h.theta, gid=res.h.gid, K=res.h.K, N=res.h.N, pairwise=res.h.pairwise,
+                     ranked=res.h.ranked)
     extra["value_tables"] = str(tables)
     if res.x is not None:
         target = res.exact_game
@@ -90,8 +91,12 @@ def _lower_bound(game, res, settings) -> dict:
     n, seed = settings.best_response_iterations, settings.seed
     reply_a, _ = adp_best_response(game, res.controller, "attacker", settings, n)
     reply_c, _ = adp_best_response(game, res.attacker, "controller", settings, n)
-    T, batch = settings.lower_bound_steps, min(100, settings.lower_bound_steps)
-    pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed + i)
+    # each simulated step solves every environment's stage game (an O(K) LP at K = 100: 2 to 3 ms),
+    # so the burn-in, paid per environment, is most of the cost: 50 environments and 3 N steps of
+    # burn-in (under the pair a link renews every few steps) instead of 100 and 10 N, 14,500 solves
+    # per value at T = 10,000 instead of 40,000 (docs/adp.md, "Exploitability")
+    T, batch, burn = settings.lower_bound_steps, min(50, settings.lower_bound_steps), 3 * game.N
+    pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed + i, burn_in=burn)
                       for i, (c, a) in enumerate(((res.controller, res.attacker), (res.controller, reply_a),
                                                   (reply_c, res.attacker))))
     gap, se = up.avg_cost - down.avg_cost, math.hypot(up.stderr, down.stderr)
@@ -102,7 +107,8 @@ def _lower_bound(game, res, settings) -> dict:
             "reply_values": {"attacker_reply": [up.avg_cost, up.stderr], "controller_reply": [down.avg_cost,
                                                                                              down.stderr]},
             "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies, each by Monte Carlo ({T:,} "
-                       f"steps, {batch} environments), a lower bound up to its standard error; no upper bound "
+                       f"steps, {batch} environments after {burn} steps of burn-in), a lower bound up to its "
+                       "standard error; no upper bound "
                        "is certified beyond the product space or quotient")}
 
 

@@ -434,7 +434,9 @@ class ADPPolicy:
         self.stage = stage
         self.player = checks.choice("player", player, ("controller", "attacker"))
         self.cap = stage.links.max_tx if player == "controller" else stage.links.max_jam
-        self._cache: dict = {}
+        # one stage solve gives both players' strategies: the pair on one stage shares the cache
+        # (a simulation of the pair solves each visited state once, not once per player)
+        self._cache: dict = stage.__dict__.setdefault("_shared_cache", {})
         self.cache_size = cache_size
 
     def _solved(self, tau: np.ndarray):
@@ -446,13 +448,14 @@ class ADPPolicy:
             uniq = {keys[i]: i for i in missing}
             idx = list(uniq.values())
             _, xbar, ybar, xd, yd = self.stage.solve(tau[idx])
-            marg = xbar if self.player == "controller" else ybar
-            dist = xd if self.player == "controller" else yd
             if len(self._cache) + len(idx) > self.cache_size:  # full: keep only this call's hits
-                self._cache = {k: self._cache[k] for k in keys if k in self._cache}
+                keep = {k: self._cache[k] for k in keys if k in self._cache}
+                self._cache.clear()  # in place: the other player's policy holds the same dict
+                self._cache.update(keep)
             for j, i in enumerate(idx):
-                self._cache[keys[i]] = (marg[j], None if dist is None else dist[j])
-        return [self._cache[k] for k in keys]
+                self._cache[keys[i]] = (xbar[j], ybar[j], None if xd is None else xd[j], None if yd is None else yd[j])
+        c = 0 if self.player == "controller" else 1
+        return [(e[c], e[2 + c]) for e in (self._cache[k] for k in keys)]
 
     def marginals(self, tau) -> np.ndarray:
         return np.stack([m for m, _ in self._solved(tau)])
@@ -509,7 +512,7 @@ class BestResponsePolicy(ADPPolicy):
         self.cap = links.max_tx if player == "controller" else links.max_jam
         self._cache = {}
         self.cache_size = 200_000
-        self.stage = self
+        self.stage = self  # its own one-sided stage: a cache of its own
 
     def solve(self, tau):
         val, marg = _one_sided(self.links, self.h, tau, self.player, self.opponent, self.members)
@@ -557,12 +560,19 @@ def _single_link_game(links: _Links, k: int, nu: float, mu: float, objective: st
                           force_last=False, objective=objective, eta=links.eta if links.eta < 1 else 1.0 - 1e-8)
 
 
-def price_decomposition(game: NetworkGame, rounds: int = 3, steps: int = 30) -> dict:
+def price_decomposition(game: NetworkGame, steps: int = 30, rtol: float = 1e-3) -> dict:
     """Relax the caps to prices: ``nu`` (controller) and ``mu`` (jammer) split the game into
-    single-link paper games with ``c_s + nu``, ``c_a + mu``; each price by bisection so that the
-    links' long-run transmissions (jams) sum to at most ``max_tx`` (``max_jam``), alternating a few
-    rounds. Returns ``nu``, ``mu``, the per-group relative values ``u [G, N]``, the summed gain
-    and the per-link rates."""
+    single-link paper games with ``c_s + nu``, ``c_a + mu``, each solved exactly. The jammer's
+    price is the smallest ``mu(nu)`` whose long-run jams sum to at most ``max_jam`` against each
+    controller price, and ``nu`` the smallest whose transmissions sum to at most ``max_tx`` with the
+    jammer at ``mu(nu)``: nested bisections, each to a relative width ``rtol`` (at most ``steps``
+    halvings). Alternating the two bisections instead escalates where both caps bind: a higher
+    ``nu`` makes every failed transmission dearer, so the jammer jams more and needs a higher
+    ``mu``, against which the controller again transmits more (K = 100 identical paper plants:
+    ``nu = 3.5e7``, ``mu = 2.0e7`` after three rounds, against ``nu = 969``, ``mu = 1178``
+    nested; docs/adp.md "Warm start"). Returns ``nu``, ``mu``, the per-group relative values
+    ``u [G, N]``, the summed gain, the Lagrangian value (the gain less ``nu max_tx`` and plus
+    ``mu max_jam``) and the per-link rates."""
     links = _Links.of(game)
     groups = game.link_groups()
     reps = [g[0] for g in groups]
@@ -588,24 +598,28 @@ def price_decomposition(game: NetworkGame, rounds: int = 3, steps: int = 30) -> 
         return cache[key]
 
     def bisect(rate_of, cap):
+        """The smallest price (to ``rtol``) at which ``rate_of`` is at most ``cap``."""
         if rate_of(0.0) <= cap + 1e-9:
             return 0.0
-        hi = 1.0 + float(links.costs.max()) + float(max(links.c_s.max(), links.c_a.max()))
+        lo, hi = 0.0, 1.0
         while rate_of(hi) > cap + 1e-9:
-            hi *= 4.0
-        lo = 0.0
+            lo, hi = hi, hi * 4.0
         for _ in range(steps):
+            if hi - lo <= rtol * hi:
+                break
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if rate_of(mid) > cap else (lo, mid)
         return hi
 
-    nu = mu = 0.0
-    for _ in range(rounds):
-        nu = bisect(lambda v, m=mu: float(sizes @ solve_all(v, m)[1]), game.max_tx)
-        mu = bisect(lambda v, n=nu: float(sizes @ solve_all(n, v)[2]), game.max_jam)
+    def mu_of(nu):
+        return bisect(lambda v: float(sizes @ solve_all(nu, v)[2]), game.max_jam)
+
+    nu = bisect(lambda v: float(sizes @ solve_all(v, mu_of(v))[1]), game.max_tx)
+    mu = mu_of(nu)
     sols, pt, pa = solve_all(nu, mu)
     u = np.stack([s.relative_values for s in sols])
-    return {"nu": nu, "mu": mu, "u": u, "gain": float(sizes @ np.array([s.value for s in sols])),
+    gain = float(sizes @ np.array([s.value for s in sols]))
+    return {"nu": nu, "mu": mu, "u": u, "gain": gain, "lagrangian": gain - nu * game.max_tx + mu * game.max_jam,
             "p_transmit": pt, "p_attack": pa, "groups": groups}
 
 
@@ -796,7 +810,7 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
                              step_fn, t0)
     res = ADPResult(controller=ADPPolicy(stage, "controller"), attacker=ADPPolicy(stage, "attacker"), h=h,
                     value_estimate=gain, iterations=it, solve_s=0.0, history=history,
-                    prices={k: v for k, v in prices.items() if k in ("nu", "mu", "gain")})
+                    prices={k: v for k, v in prices.items() if k in ("nu", "mu", "gain", "lagrangian")})
     if settings.exact_check:
         target = _exact_target(game)
         if target is not None:
