@@ -344,6 +344,8 @@ def test_the_command_s_simulated_lower_bound_bounds_the_exact_nash_conv():
     assert out["value_simulated"] == pytest.approx(exact.value, abs=4 * out["value_simulated_stderr"])
     assert out["nash_conv_lower"] <= exact.nash_conv + 4 * out["nash_conv_lower_stderr"]
     (up, _), (down, _) = out["reply_values"]["attacker_reply"], out["reply_values"]["controller_reply"]
-    assert out["nash_conv_lower"] == up - down  # J(x, a') - J(c', y): the attacker's reply raises the cost
+    # J(x, a') - J(c', y), each side's reply the better of the ADP one and the pair's own policy
+    pair = out["value_simulated"]
+    assert out["nash_conv_lower"] == max(up, pair) - min(down, pair)
     none = _lower_bound(game, res, adp.ADPSettings(lower_bound_steps=0))
     assert none["nash_conv_lower"] is None and "lower_bound_steps = 0" in none["bounds"]

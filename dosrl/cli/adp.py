@@ -78,10 +78,11 @@ def run_adp(cfg: DictConfig, game) -> dict:
 
 def _lower_bound(game, res, settings) -> dict:
     """Beyond the exact sizes: ``J(x, a') - J(c', y)`` for the ADP replies ``a'``, ``c'``
-    (:func:`~dosrl.solvers.adp.adp_best_response`), each value estimated by the lazy network
-    Monte Carlo. Any replies give ``J(x, a') <= J(x, BR(x))`` and ``J(c', y) >= J(BR(y), y)``, so
-    the difference bounds NashConv from below, up to its standard error (docs/adp.md,
-    "Exploitability"). No upper bound is certified at these sizes."""
+    (:func:`~dosrl.solvers.adp.adp_best_response`) or the pair's own ``y``, ``x`` where those
+    are estimated better, each value estimated by the lazy network Monte Carlo. Any replies give
+    ``J(x, a') <= J(x, BR(x))`` and ``J(c', y) >= J(BR(y), y)``, so the difference bounds NashConv
+    from below, up to its standard error (docs/adp.md, "Exploitability"). No upper bound is
+    certified at these sizes."""
     none = {"nash_conv_lower": None, "nash_conv_lower_stderr": None, "nash_conv_lower_pct": None,
             "value_simulated": None, "value_simulated_stderr": None}
     if settings.lower_bound_steps == 0:
@@ -99,14 +100,19 @@ def _lower_bound(game, res, settings) -> dict:
     pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed + i, burn_in=burn)
                       for i, (c, a) in enumerate(((res.controller, res.attacker), (res.controller, reply_a),
                                                   (reply_c, res.attacker))))
-    gap, se = up.avg_cost - down.avg_cost, math.hypot(up.stderr, down.stderr)
+    # the pair's own policies are replies too: each side takes the better of the two by its estimate
+    # (K = 20: the ADP controller reply cost 134.0 against the pair's own 125.4)
+    hi = max((up, pair), key=lambda r: r.avg_cost)
+    lo = min((down, pair), key=lambda r: r.avg_cost)
+    gap, se = hi.avg_cost - lo.avg_cost, math.hypot(hi.stderr, lo.stderr)
     return {"nash_conv_lower": gap, "nash_conv_lower_stderr": se,
             "nash_conv_lower_pct": 100.0 * gap / abs(pair.avg_cost) if pair.avg_cost else None,
             "value_simulated": pair.avg_cost, "value_simulated_stderr": pair.stderr,
             "bound_s": time.perf_counter() - t0,
             "reply_values": {"attacker_reply": [up.avg_cost, up.stderr], "controller_reply": [down.avg_cost,
                                                                                              down.stderr]},
-            "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies, each by Monte Carlo ({T:,} "
+            "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies or the pair's own policies, "
+                       f"whichever estimate is the larger (smaller), each by Monte Carlo ({T:,} "
                        f"steps, {batch} environments after {burn} steps of burn-in), a lower bound up to its "
                        "standard error; no upper bound "
                        "is certified beyond the product space or quotient")}
