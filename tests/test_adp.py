@@ -239,7 +239,8 @@ def test_fixed_seed_reproduces():
     ("iterations", 0, "solver.iterations"), ("samples", 5, "solver.samples"),
     ("exploration", 1.0, "solver.exploration"),
     ("ridge", 0.0, "solver.ridge"), ("step_size", 1.5, "solver.step_size"), ("pairwise", "yes", "solver.pairwise"),
-    ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus"), ("value_class", "pairs", "solver.value_class")])
+    ("time_limit", -1, "solver.time_limit"), ("bogus", 1, "solver.bogus"),
+    ("value_class", "pairs", "solver.value_class")])
 def test_bad_settings_are_refused(key, value, needle):
     with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
         adp.settings_from_config({"name": "adp", key: value})
