@@ -175,7 +175,8 @@ def curve_case(family: str, K: int, N: int, seed: int, max_product: int, max_rep
     if adp:
         s = run_cli(overrides, "adp")
         row["adp"] = s if "error" in s else {k: s.get(k) for k in (
-            "value", "nash_conv", "nash_conv_pct", "nash_conv_lower", "nash_conv_upper", "solve_s", "wall_s")}
+            "value", "nash_conv", "nash_conv_pct", "nash_conv_lower", "nash_conv_lower_pct", "nash_conv_upper",
+            "solve_s", "bound_s", "wall_s")}
     if dqn is not None and K <= 4:
         row["minimax_dqn"] = learn([*overrides, "solver.monitor_exact=false"], "minimax_dqn", dqn)
     return row
@@ -190,7 +191,8 @@ def _pct(nc, value) -> float | None:
 
 
 def adp_nash_conv_pct(adp: dict, value) -> tuple[float | None, str]:
-    """ADP's NashConv in % of the (exact where known) value, and how it is known: exact, or its upper bound."""
+    """ADP's NashConv in % of the (exact where known) value, and how it is known: exact, its upper
+    bound, or (past the exact sizes) its simulated lower bound, in % of the simulated pair cost."""
     if not isinstance(adp, dict) or "error" in adp:
         return None, "-"
     ref = value if value else adp.get("value")
@@ -198,6 +200,8 @@ def adp_nash_conv_pct(adp: dict, value) -> tuple[float | None, str]:
         return _pct(adp["nash_conv"], ref), "exact"
     if adp.get("nash_conv_upper") is not None:
         return _pct(adp["nash_conv_upper"], ref), "upper"
+    if adp.get("nash_conv_lower_pct") is not None:
+        return adp["nash_conv_lower_pct"], "lower"
     return None, "-"
 
 

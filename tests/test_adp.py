@@ -315,7 +315,8 @@ def test_cli_writes_the_exact_solver_s_outputs(tmp_path):
 
 @pytest.mark.slow  # a process each (~10 s); settings_from_config's refusals are tested above in-process
 @pytest.mark.parametrize("arg,needle", [("solver.exploration=1.5", "solver.exploration"),
-                                        ("solver.pairwise=maybe", "solver.pairwise")])
+                                        ("solver.pairwise=maybe", "solver.pairwise"),
+                                        ("solver.value_class=pairs", "solver.value_class")])
 def test_cli_refuses_bad_settings(tmp_path, arg, needle):
     proc = _cli(tmp_path, arg)
     assert proc.returncode == 2

@@ -6,8 +6,10 @@ and never the enumerated ``2^K`` action lists or arrival sets, except where a sm
 
 * **Value class** (:class:`ValueTables`): ``h(tau) = sum_k v_{g(k)}(tau_k) + sum_{k<l}
   w_{g(k) g(l)}(tau_k, tau_l)``, tables shared within groups of identical links (one pair table
-  per unordered pair of groups, symmetric within a group). The fit is linear in the tables:
-  weighted least squares with a ridge towards the previous tables.
+  per unordered pair of groups, symmetric within a group); or ranked (``value_class``): the same
+  on each group's sorted holding times, one table per rank (order statistics), whose stage games
+  are built by enumerating the arrival sets (:func:`ranked_stage_matrix`). The fit is linear in
+  the tables: weighted least squares with a ridge towards the previous tables.
 * **Bellman targets** are exact expectations over the independent arrivals: a link's term
   ``E g_k(tau_k') = g_k(tau_k^+) - p_k (g_k(tau_k^+) - g_k(0))``, a pair's the four outcomes of
   two independent links. The stage game at ``tau`` is then ``Q(p) = C0 + sum_k alpha_k p_k +
@@ -23,7 +25,9 @@ and never the enumerated ``2^K`` action lists or arrival sets, except where a sm
   level the gain estimate); discounted directly.
 * **States** from the current pair's occupation (persistent chains simulated a few steps per
   iteration, the stage games they visit solved on the way) plus a uniform exploration share.
-* **Warm start** from the price decomposition (:func:`price_decomposition`).
+* **Warm start** from the price decomposition (:func:`price_decomposition`, nested bisections).
+* **Policy rows** on the product space or quotient where they fit (:func:`exact_rows`: every
+  state's stage game at once, from the target's factored law).
 * **Exploitability**: exact NashConv on the product space or the quotient where it fits;
   Odoni's bounds (:func:`odoni_upper_bound`) there; beyond, :func:`adp_best_response` gives a
   best response by the same machinery (a lower bound once its value is estimated).
