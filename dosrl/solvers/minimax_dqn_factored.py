@@ -23,7 +23,9 @@ import math
 from itertools import combinations_with_replacement
 
 import numpy as np
+import scipy.sparse as sp
 import torch
+from scipy.sparse.linalg import spsolve
 
 from .. import matrix_game
 from ..errors import ConfigError
@@ -435,31 +437,58 @@ class FactoredMinimaxQ(SamplingLearner):
             mu = torch.zeros_like(mu).index_add_(0, flat, (mu.unsqueeze(-1) * P).reshape(-1))
         return mu / mu.sum()
 
+    def _evaluate(self, x: torch.Tensor, y: torch.Tensor, nxt: torch.Tensor, q: torch.Tensor,
+                  Q0: torch.Tensor) -> torch.Tensor:
+        """The pair's own relative values under the estimate, solved exactly (one sparse linear
+        system): ``V = c_pi - rho + eta P_pi V``, ``V(0) = 0``; ``Q0`` is the operator at ``V = 0``."""
+        S, (_, m, n) = x.shape[0], self.shape
+        c = torch.einsum("si,sij,sj->s", x, Q0, y).cpu().numpy()
+        P = torch.einsum("si,sj,ijr->sr", x, y, q.view(m, n, -1)).cpu().numpy()
+        A = sp.identity(S, format="csr") - self.eta * sp.csr_matrix(
+            (P.ravel(), (np.repeat(np.arange(S), P.shape[1]), nxt.cpu().numpy().ravel())), shape=(S, S))
+        A = A.tolil()
+        A[:, 0] = 1.0  # V(0) = 0, so its column carries the level rho instead
+        z = spsolve(A.tocsc(), c)
+        z[0] = 0.0
+        return torch.as_tensor(z, dtype=torch.float64, device=x.device)
+
     def refresh(self) -> None:
-        """Sweeps of relative value iteration projected on the value class, under the model
-        estimated from every transition so far, weighted where the pair goes; then the best-pair
-        rule on the held-out transitions."""
+        """Relative value iteration under the model estimated from every transition so far,
+        each step either the pair's exact evaluation (policy iteration) or, where that does not
+        shrink the Bellman residual, a damped sweep; then the best-pair rule on the held-out
+        transitions."""
         s = self.settings
         S = self.value.size  # the states swept
         apply, nxt, q = self.operator(self.model)
+        Q0 = apply(torch.zeros(S, dtype=torch.float64, device=self.device))
         V = self.value()
-        for _ in range(self.sweeps_per_refresh):
-            Vq, x, y = self._solve(apply(V))
+        Vq, x, y = self._solve(apply(V))
+        span = lambda d: float(d.max() - d.min())  # noqa: E731
+        converged, sweeps = False, self.sweeps_per_refresh
+        for k in range(sweeps + 1):
             rho = float(self.weight @ (Vq - V))
-            self.value.fit(V + DAMPING * (Vq - rho - V), self.weight, s.backfit_cycles)
+            # the table holds every function: span(T V - V) is the residual, and the step's size
+            converged = span(Vq - V) <= s.tolerance * max(abs(rho), 1e-12)
+            if converged or k == sweeps:
+                break
+            # policy iteration: a damped sweep alone moves along a chain that cycles through the
+            # holding times at ~1 state per sweep, and at a threshold of ~900 oscillated over
+            # thousands of sweeps (docs/learners/minimax_dqn.md, "Policy evaluation steps")
+            W = self._evaluate(x, y, nxt, q, Q0)
+            Wq, wx, wy = self._solve(apply(W))
+            if span(Wq - W) < span(Vq - V):
+                self.value.fit(W, self.weight, s.backfit_cycles)
+            else:
+                self.value.fit(V + DAMPING * (Vq - rho - V), self.weight, s.backfit_cycles)
             self.value.anchor()  # relative values: V(0) = 0 pins the level (and the discounted variant's)
             self.grad_steps += 1
-            V_new = self.value()
-            step = V_new - V
-            V = V_new
-            # the iterate has settled (the table holds every function: span(T V - V) is this)
-            if float(step.max() - step.min()) <= s.tolerance * max(abs(rho), 1e-12):
-                break
-        self.x, self.y, self.rho = x, y, rho
+            V = self.value()
+            Vq, x, y = (Wq, wx, wy) if self.value.exact and torch.equal(V, W) else self._solve(apply(V))
+        self.x, self.y, self.rho = x, y, float(self.weight @ (Vq - V))
         self._play()
         self.mu = mu = self._stationary(nxt, q, x, y)
         self.weight = (1.0 - s.uniform_weight) * mu + s.uniform_weight / S
-        self._choose_best()
+        self._choose_best(converged)
         self.target_updates += 1
 
     @property
@@ -483,13 +512,16 @@ class FactoredMinimaxQ(SamplingLearner):
         rho = float(self.mu @ diff)
         return float(self.mu @ (diff - rho).abs()) / max(abs(rho), 1e-12)
 
-    def _choose_best(self) -> None:
+    def _choose_best(self, converged: bool = False) -> None:
         """Keep the current iterate or the best kept one, whichever has the smaller held-out
-        residual under the held-out model as it stands now."""
+        residual under the held-out model as it stands now; a ``converged`` iterate (the fixed
+        point of the newest estimate, to the tolerance) replaces the kept one: its held-out
+        residual is then the held-out estimate's own noise, and an older iterate won on it by
+        chance (docs/learners/minimax_dqn.md, "Policy evaluation steps")."""
         now = self.held_out_residual(self.value.tables)
         best = self.held_out_residual(self.best_tables) if self.best_residual < math.inf else math.inf
         self.last_residual = now
-        if now <= best or not math.isfinite(best):
+        if converged or now <= best or not math.isfinite(best):
             self.best_tables, self.best_residual = [t.clone() for t in self.value.tables], now
             self._returned = (self.x, self.y)
         else:
