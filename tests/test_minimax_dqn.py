@@ -531,3 +531,34 @@ def test_a_run_shorter_than_solve_every_still_returns_a_solved_pair(easy_game):
     assert learner.target_updates == 1 and math.isfinite(learner.value_estimate)
     exact = solve_stationary(easy_game).value
     assert nash_conv(easy_game, x, y)["nash_conv"] <= 0.05 * exact
+
+
+def test_factored_refresh_reaches_the_fixed_point_of_its_estimate_on_a_deep_game():
+    """A game whose equilibrium waits ~220 steps before transmitting: the pair's chain cycles
+    through the holding times, where damped sweeps alone move ~1 state per sweep and oscillated
+    for thousands of sweeps. One refresh (at most 66 steps here) must end at the fixed point of
+    the estimate, and its policy-evaluation step must solve the pair's average-cost equation,
+    checked here by dense numpy algebra (the stationary law's level, the equation's residual)."""
+    from dosrl.system import make_system
+
+    integrator = dict(A=[[1.0]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[1.0]], W=[[1.0]], U=[[1.0]])
+    game = make_game(make_system(**integrator), N=300, lam=0.6, lam_a=0.3, c_s=1000.0, c_a=1000.0 / 6)
+    learner = _factored_run(game, 60_000)
+    learner.refresh()
+    apply, nxt, q = learner.operator(learner.model)
+    V = learner.value()
+    TV = matrix_game.solve_stage(apply(V), learner.forced)[0]
+    assert float((TV - V).max() - (TV - V).min()) <= 1e-6 * abs(learner.rho)
+    # the evaluation of the pair, against a dense solve of the same chain
+    S, m, n = learner.shape
+    x, y = learner.x, learner.y
+    W = learner._evaluate(x, y, nxt, q, apply(torch.zeros(S, dtype=torch.float64))).numpy()
+    P = np.zeros((S, S))
+    np.add.at(P, (np.repeat(np.arange(S), nxt.shape[1]), nxt.numpy().ravel()),
+              torch.einsum("si,sj,ijr->sr", x, y, q.view(m, n, -1)).numpy().ravel())
+    c = torch.einsum("si,sij,sj->s", x, apply(torch.zeros(S, dtype=torch.float64)), y).numpy()
+    evals, evecs = np.linalg.eig(P.T)
+    pi = np.real(evecs[:, np.argmin(abs(evals - 1.0))])
+    rho = float(pi @ c / pi.sum())
+    assert W[0] == 0.0
+    assert np.abs(c - rho + P @ W - W).max() <= 1e-6 * abs(rho)

@@ -473,17 +473,19 @@ class FactoredMinimaxQ(SamplingLearner):
                 break
             # policy iteration: a damped sweep alone moves along a chain that cycles through the
             # holding times at ~1 state per sweep, and at a threshold of ~900 oscillated over
-            # thousands of sweeps (docs/learners/minimax_dqn.md, "Policy evaluation steps")
-            W = self._evaluate(x, y, nxt, q, Q0)
-            Wq, wx, wy = self._solve(apply(W))
-            if span(Wq - W) < span(Vq - V):
+            # thousands of sweeps (docs/learners/minimax_dqn.md, "Policy evaluation steps"). One
+            # plant only: its chain (reset to 0 or tau + 1) factors in O(N); a network's resets of
+            # some links fill the factor in (5 s a solve at K = 4, N = 30 against 0.1 s a sweep)
+            W = self._evaluate(x, y, nxt, q, Q0) if self.K == 1 else None
+            Wq, wx, wy = (None, None, None) if W is None else self._solve(apply(W))
+            if W is not None and span(Wq - W) < span(Vq - V):
                 self.value.fit(W, self.weight, s.backfit_cycles)
             else:
                 self.value.fit(V + DAMPING * (Vq - rho - V), self.weight, s.backfit_cycles)
             self.value.anchor()  # relative values: V(0) = 0 pins the level (and the discounted variant's)
             self.grad_steps += 1
             V = self.value()
-            Vq, x, y = (Wq, wx, wy) if self.value.exact and torch.equal(V, W) else self._solve(apply(V))
+            Vq, x, y = (Wq, wx, wy) if W is not None and torch.equal(V, W) else self._solve(apply(V))
         self.x, self.y, self.rho = x, y, float(self.weight @ (Vq - V))
         self._play()
         self.mu = mu = self._stationary(nxt, q, x, y)
