@@ -467,8 +467,8 @@ class FactoredMinimaxQ(SamplingLearner):
         converged, sweeps = False, self.sweeps_per_refresh
         for k in range(sweeps + 1):
             rho = float(self.weight @ (Vq - V))
-            # the table holds every function: span(T V - V) is the residual, and the step's size
-            converged = span(Vq - V) <= s.tolerance * max(abs(rho), 1e-12)
+            # the table holds every function: a damped sweep would move V by DAMPING span(T V - V)
+            converged = DAMPING * span(Vq - V) <= s.tolerance * max(abs(rho), 1e-12)
             if converged or k == sweeps:
                 break
             # policy iteration: a damped sweep alone moves along a chain that cycles through the
