@@ -1,10 +1,19 @@
+import os
 import warnings
 
 import numpy as np
 import pytest
+import torch
 
 from dosrl.game import make_game
 from dosrl.system import make_system
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # pytest -n 2: two workers on two cores, one thread each (and in the commands they start),
+    # not two threads each fighting for the other's core
+    torch.set_num_threads(1)
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 PAPER = dict(
     A=[[1.2, 1.0], [0.0, 1.0]], B=[[1.0], [2.0]], C=[[1.0, 1.0]],
