@@ -229,7 +229,7 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
                                f"{str(exc).strip().splitlines()[0]}") from None
             bases.append((cfg, {g: str(cfg.hydra.runtime.choices.get(g)) for g in _group_names()}))
         if multirun:
-            _refuse_shared_eval_out(parsed, first)
+            _refuse_shared_eval_out(parsed, first, parser)
         for text, kind, path in keys:
             problems = [_check_key(text, kind, path, cfg, choices) for cfg, choices in bases]
             if kind == "force":  # ++key: a key of at least one job
@@ -247,15 +247,14 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
             raise _Refused(str(exc).strip().splitlines()[0]) from None
 
 
-def _refuse_shared_eval_out(parsed: list, first: DictConfig) -> None:
+def _refuse_shared_eval_out(parsed: list, first: DictConfig, parser) -> None:
     """``eval.out`` names one file: every job of a sweep would overwrite the last one's. Refused
     unless it is swept too or differs per job through an interpolation (``${hydra:job.num}``)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
     own = [f"{k}={v}" for k, v in (first.hydra.sweeper.get("params") or {}).items()]  # a config's own sweep
     swept = [o for _, o in parsed if o.is_sweep_override()]
-    swept += [o for o in OverridesParser.create().parse_overrides(own) if o.is_sweep_override()]
+    swept += [o for o in parser.parse_overrides(own) if o.is_sweep_override()]
     n_jobs = 1
     for o in swept:
         try:
