@@ -7,6 +7,7 @@ spaces where the exact solver does not reach, judged by exact NashConv through t
     python benchmarks/bench_network.py --exact --out /tmp/network.json   # ... and the figures as JSON
     python benchmarks/bench_network.py --curve --png /tmp/k.png --out /tmp/k.json   # the K curve only
     python benchmarks/bench_network.py --curve --no-adp --k-max 8    # its exact part (about 5 min)
+    python benchmarks/bench_network.py --adp-targets --out /tmp/adp.json   # solver=adp's target rows (15 min)
 
 The K curve (``--curve``), at a fixed ``N`` (``--n``, default 10) for ``K = 1..--k-max``, in three
 families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, identical links with
@@ -24,6 +25,12 @@ families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, id
   ``solver=adp`` does not exist (``--no-adp`` skips it too);
 * minimax-DQN's NashConv after ``--seconds`` (600) of training, for ``K <= 4``: opt-in with
   ``--dqn`` (off by default: 600 s per case).
+
+``--adp-targets`` runs ``solver=adp`` with every default on the five ADP cases of docs/adp.md's
+target table (K = 3 heterogeneous, 4, 6, 20 heterogeneous, 100; the heterogeneous links are
+``dosrl.solvers.adp.random_network_config(K, 0)``), through the command line, and prints each
+one's time against its budget (a ratio) and its NashConv: exact where the product space or the
+quotient fits, else the simulated lower bound.
 
 ``--png PATH`` draws NashConv (relative to the value) and time against K; ``--out PATH`` writes
 every table as stamped JSON. The exact timings run in this process with OpenBLAS on one thread
@@ -52,7 +59,7 @@ if __package__ in (None, ""):  # run as a file: the repository on the path, for 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._results import REPO, write_json  # noqa: E402
-from benchmarks.network_family import random_network  # noqa: E402
+from benchmarks.network_family import _flow, random_network  # noqa: E402
 from dosrl.config import build_model  # noqa: E402
 from dosrl.errors import ConfigError  # noqa: E402
 from dosrl.network_quotient import QuotientNetworkGame, quotient  # noqa: E402
@@ -236,6 +243,56 @@ def curve_part(N: int, k_max: int, seed: int, max_product: int, max_reply: int, 
     return rows
 
 
+# solver=adp's target rows (docs/adp.md): name, overrides, the time budget (s), the NashConv target (% or None)
+def adp_target_cases() -> list[tuple[str, list[str], float, float | None]]:
+    from dosrl.solvers.adp import random_network_config
+
+    def hetero(K):
+        return ["game=network", *(f"game.{k}={_flow(v)}" for k, v in random_network_config(K, 0).items())]
+
+    return [
+        ("K=3, N=30, max_tx=1, heterogeneous", [*hetero(3), "game.N=30", "game.max_tx=1"], 120.0, 2.0),
+        ("K=4, N=30, max_tx=2, identical", ["game=network", plants(4), "game.N=30", "game.max_tx=2"], 120.0, 1.0),
+        ("K=6, N=20, max_tx=3, max_jam=2, identical", ["game=network", plants(6), "game.N=20", "game.max_tx=3",
+                                                       "game.max_jam=2"], 300.0, 1.0),
+        ("K=20, N=30, max_tx=4, max_jam=2, heterogeneous", [*hetero(20), "game.N=30", "game.max_tx=4",
+                                                            "game.max_jam=2"], 600.0, None),
+        ("K=100, N=30, max_tx=20, max_jam=10, identical", ["game=network", plants(100), "game.N=30",
+                                                           "game.max_tx=20", "game.max_jam=10"], 600.0, None),
+    ]
+
+
+def adp_targets_part() -> list:
+    """Each target case with solver=adp's defaults: its time (the ADP solve; with the lower bound
+    where there is one; the wall clock of the whole command, exact judgement included) over its
+    budget, and its NashConv in % of the value (exact) or the simulated lower bound."""
+    rows = []
+    print("\nsolver=adp with its defaults on the target cases (seconds; NashConv in % of the value)")
+    print(f"{'case':>48} {'ADP s':>7} {'bound s':>8} {'wall s':>7} {'budget':>7} {'ratio':>6} "
+          f"{'NashConv %':>16} {'target':>7}")
+    for name, overrides, budget, target in adp_target_cases():
+        s = run_cli(overrides, "adp")
+        if "error" in s:
+            print(f"{name:>48}  error: {s['error']}", flush=True)
+            rows.append({"case": name, "error": s["error"]})
+            continue
+        pct, how = adp_nash_conv_pct(s, s.get("value"))
+        # the budget is for the solve and its bounds; the exact judgement (K <= 6) is extra
+        spent = s["solve_s"] + (s.get("bound_s") or 0.0)
+        row = {"case": name, "budget_s": budget, "target_pct": target, "nash_conv_pct": pct, "known": how,
+               **{k: s.get(k) for k in ("value", "nash_conv", "nash_conv_lower", "nash_conv_lower_stderr",
+                                        "nash_conv_lower_pct", "nash_conv_upper", "value_simulated",
+                                        "value_simulated_stderr", "solve_s", "bound_s", "wall_s",
+                                        "value_class", "iterations")}}
+        rows.append(row)
+        lower = "" if how != "lower" else f" ± {100 * s['nash_conv_lower_stderr'] / abs(s['value_simulated']):.2g}"
+        print(f"{name:>48} {s['solve_s']:>7.1f} {(s.get('bound_s') or 0.0):>8.1f} {s['wall_s']:>7.1f} "
+              f"{budget:>7.0f} {spent / budget:>6.2f} "
+              f"{(f'{pct:.3g}{lower} ({how})' if pct is not None else '-'):>16} "
+              f"{(f'{target:g}%' if target is not None else 'bounds'):>7}", flush=True)
+    return rows
+
+
 def plot_curve(rows: list, path: Path) -> None:
     """NashConv (% of the value) and time against K, one line per family and solver."""
     import matplotlib
@@ -289,6 +346,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--exact", action="store_true", help="only the exact solver's timings")
     ap.add_argument("--curve", action="store_true", help="only the K curve")
+    ap.add_argument("--adp-targets", action="store_true", help="only solver=adp's target rows")
     ap.add_argument("--seconds", type=float, default=600.0, help="training seconds per learner")
     ap.add_argument("--n", type=int, default=10, help="the K curve's N (default 10)")
     ap.add_argument("--k-max", type=int, default=8, help="the K curve's largest K (default 8)")
@@ -310,6 +368,11 @@ def main() -> None:
     bad = [f for f in families if f not in FAMILIES]
     if bad:
         ap.error(f"--families: {bad[0]!r} is not one of {list(FAMILIES)}")
+    if a.adp_targets:
+        res = {"adp_targets": adp_targets_part()}
+        if a.out:
+            write_json(a.out, res)
+        return
     res = {} if a.curve else exact_part()
     if not a.exact:
         res["curve"] = curve_part(a.n, a.k_max, a.seed, a.max_product_states, a.max_reply_entries, families,

@@ -255,6 +255,19 @@ def test_too_large_problems_are_refused_with_their_size():
         adp.ValueTables(80, 30, adp._groups_index(het), True)
 
 
+def test_pairwise_auto_takes_pairs_only_where_the_stage_games_enumerate():
+    # C(20, <= 4) x C(20, <= 2) = 1,307,356 cells per state (past MAX_STAGE_CELLS): auto drops the
+    # pair tables where true is refused; C(4, <= 2) x C(4, <= 2) = 121 cells: auto keeps them
+    big = dosrl.make_network_game([PLANT] * 20, N=30, max_tx=4, max_jam=2, warn=False)
+    small = dosrl.make_network_game([PLANT] * 4, N=8, max_tx=2, max_jam=2, warn=False)
+    assert adp.ADPSettings().pairwise == "auto" and adp.settings_from_config({"pairwise": "auto"}).pairwise == "auto"
+    assert adp.resolve_pairwise(big, adp.ADPSettings()).pairwise is False
+    assert adp.resolve_pairwise(small, adp.ADPSettings()).pairwise is True
+    assert adp.resolve_pairwise(big, adp.ADPSettings(pairwise=False)).pairwise is False
+    assert not adp.value_tables_for(big, adp.ADPSettings()).pairwise
+    assert adp.value_tables_for(small, adp.ADPSettings()).ranked  # identical links, pairs: ranked tables
+
+
 def test_large_games_build_lazily():
     """K = 100: building the game and the price decomposition touch no 2^K list."""
     game = dosrl.make_network_game([PLANT] * 100, N=30, max_tx=10, max_jam=10, c_s=3.0, c_a=2.0, warn=False)
@@ -351,3 +364,37 @@ def test_the_command_s_simulated_lower_bound_bounds_the_exact_nash_conv():
     assert out["nash_conv_lower"] == max(up, pair) - min(down, pair)
     none = _lower_bound(game, res, adp.ADPSettings(lower_bound_steps=0))
     assert none["nash_conv_lower"] is None and "lower_bound_steps = 0" in none["bounds"]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_marginal_minimax_is_the_subset_matrix_game(seed):
+    # min_x max_y a.x + b.y + sum D x y over {0 <= x <= 1, sum x <= cap}: the polytopes' vertices
+    # are the subsets of at most cap links, so the value is the matrix game over those subsets;
+    # mixed signs of a, b and D, and magnitudes from 1e-3 to 1e7
+    rng = np.random.default_rng(seed)
+    K, B = 5, 30
+    subsets = lambda cap: np.array([s for s in itertools.product([0, 1], repeat=K) if sum(s) <= cap], float)  # noqa: E731
+    for cap_min, cap_max in [(1, 1), (2, 3), (4, 2), (5, 5)]:
+        scale = 10.0 ** rng.uniform(-3, 7, (B, 1))
+        a, b, D = (rng.normal(size=(B, K)) * scale for _ in range(3))
+        v, x = adp.marginal_minimax(a, b, D, cap_min, cap_max)
+        T, J = subsets(cap_min), subsets(cap_max)
+        Q = (T @ a.T).T[:, :, None] + (J @ b.T).T[:, None, :] + np.einsum("ik,jk,bk->bij", T, J, D)
+        v_full = matrix_game.solve(torch.from_numpy(Q), method="lp")[0].numpy()
+        tol = 1e-10 * scale[:, 0] * K
+        assert np.all(np.abs(v - v_full) <= tol)
+        assert np.all(x >= 0) and np.all(x <= 1) and np.all(x.sum(1) <= cap_min + 1e-12)
+        # x is a minimiser: the jammer's best reply to it (the cap_max largest positive b + D x) gains no more than v
+        worst = (a * x).sum(1) + np.sort(np.maximum(b + D * x, 0.0), 1)[:, ::-1][:, :cap_max].sum(1)
+        assert np.all(worst <= v_full + tol)
+
+
+def test_compact_stage_search_agrees_with_the_lp():
+    game = hetero(max_tx=2, max_jam=1)
+    links = adp._Links.of(game)
+    rng = np.random.default_rng(7)
+    h = adp.ValueTables(game.K, game.N, np.arange(game.K), False, rng.normal(size=game.K * game.N) * 1e5)
+    C0, al, _ = adp.stage_coefficients(links, h, rng.integers(0, game.N, (100, game.K)))
+    v, _, _ = adp.compact_stage(links, C0, al)
+    v_lp, _, _ = adp.compact_stage(links, C0, al, method="lp")
+    np.testing.assert_allclose(v, v_lp, rtol=1e-11, atol=1e-6)

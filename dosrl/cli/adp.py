@@ -8,6 +8,7 @@ and says which bounds are not available, and ``value_tables.npz`` the fitted tab
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -22,6 +23,8 @@ from .report import make_summary, write_outputs
 
 __all__ = ["run_adp"]
 
+_log = logging.getLogger(__name__)
+
 
 def run_adp(cfg: DictConfig, game) -> dict:
     """``solver=adp``: settings validated, and the game's kind and sizes checked by
@@ -34,7 +37,9 @@ def run_adp(cfg: DictConfig, game) -> dict:
         return {"skipped": True}
     res = solve_adp(game, settings)
     extra = {"method": "adp", "value_estimate": res.value_estimate, "iterations": res.iterations,
-             "prices": res.prices, "adp_history": res.history[-1] if res.history else None}
+             "prices": res.prices, "adp_history": res.history[-1] if res.history else None,
+             # the class actually fitted (pairwise = auto and value_class = auto resolved)
+             "value_class": ("ranks" if res.h.ranked else "links") + ("+pairs" if res.h.pairwise else "")}
     tables = out / "value_tables.npz"
     atomic_write_npz(tables, theta=res.h.theta, gid=res.h.gid, K=res.h.K, N=res.h.N, pairwise=res.h.pairwise,
                      ranked=res.h.ranked)
@@ -90,8 +95,11 @@ def _lower_bound(game, res, settings) -> dict:
                                   "beyond the product space or quotient"}
     t0 = time.perf_counter()
     n, seed = settings.best_response_iterations, settings.seed
+    _log.info("adp: the lower bound: the attacker's and the controller's ADP replies (%d iterations each)", n)
     reply_a, _ = adp_best_response(game, res.controller, "attacker", settings, n)
     reply_c, _ = adp_best_response(game, res.attacker, "controller", settings, n)
+    _log.info("adp: replies done in %.1f s; three Monte Carlo values of %d steps", time.perf_counter() - t0,
+              settings.lower_bound_steps)
     # each simulated step solves every environment's stage game (an O(K) LP at K = 100: 2 to 3 ms),
     # so the burn-in, paid per environment, is most of the cost: 50 environments and 3 N steps of
     # burn-in (under the pair a link renews every few steps) instead of 100 and 10 N, 14,500 solves

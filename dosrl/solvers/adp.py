@@ -16,11 +16,12 @@ and never the enumerated ``2^K`` action lists or arrival sets, except where a sm
   sum_{k<l} beta_kl p_k p_l`` in the links' arrival probabilities ``p_k``.
 * **Stage games.** Additive ``h`` (``beta = 0``): bilinear in the marginals ``x_k = P(k in T)``,
   ``y_k = P(k in J)`` over ``{0 <= x <= 1, sum x <= max_tx}`` and ``{0 <= y <= 1, sum y <=
-  max_jam}``, solved as one LP of size ``O(K)`` per state (:func:`compact_stage`, the inner max
-  dualised; the jammer's marginals are its dual), batched block-diagonally through HiGHS, and
-  realised exactly by systematic sampling (:func:`systematic_distribution`). Pairwise ``h``:
-  the matrix game over the game's subset lists (:func:`enumerated_stage`), refused with its size
-  where those lists are too long.
+  max_jam}``: the inner max dualised leaves a one-dimensional convex problem in the jammer's
+  price, each value of it a continuous knapsack (:func:`compact_stage`, :func:`marginal_minimax`;
+  the jammer's side the same problem with the roles swapped), and the marginals are realised
+  exactly by systematic sampling (:func:`systematic_distribution`). Pairwise ``h``: the matrix
+  game over the game's subset lists (:func:`enumerated_stage`), refused with its size where
+  those lists are too long.
 * **Average cost** by relative value iteration (the target at the all-zero state subtracted, its
   level the gain estimate); discounted directly.
 * **States** from the current pair's occupation (persistent chains simulated a few steps per
@@ -35,8 +36,10 @@ and never the enumerated ``2^K`` action lists or arrival sets, except where a sm
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -52,7 +55,7 @@ from ..network_quotient import MAX_QUOTIENT_STATES, QuotientNetworkGame, quotien
 from .exact import quotient_stage, solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
-           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "enumerated_stage",
+           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "marginal_minimax", "resolve_pairwise", "enumerated_stage",
            "systematic_distribution",
            "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS", "VALUE_CLASSES",
@@ -65,6 +68,8 @@ MAX_STAGE_CELLS = 20_000
 # policy rows on every enumerable state (product or quotient): at most this many S (m + n) cells
 MAX_EXACT_ROWS = 40_000_000
 LP_CHUNK = 256  # states per block-diagonal HiGHS call
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+_log = logging.getLogger(__name__)  # a Hydra run's dosrl.log: one line per iteration
 VALUE_CLASSES = ("auto", "links", "ranks")
 
 
@@ -78,14 +83,14 @@ class ADPSettings:
     exploration: float = 0.2  # the uniform share of the samples
     ridge: float = 1e-4  # towards the previous tables, relative to the (unit) total weight
     step_size: float = 0.5  # tables <- (1 - a) old + a fitted
-    pairwise: bool = True
+    pairwise: bool | str = "auto"  # true | false | auto (true where the stage games enumerate)
     relative_weights: bool = True  # weights divided by the squared state cost (heavy tails)
     time_limit: float | None = None  # seconds for the iterations; None: all iterations
     seed: int = 0
     exact_check: bool = True  # exact NashConv and Odoni bounds where the product space or quotient fits
     odoni_sweeps: int = 50  # value-iteration sweeps that tighten the Odoni bounds
     best_response_iterations: int = 30  # iterations of adp_best_response (large games)
-    lower_bound_steps: int = 10_000  # measured Monte Carlo steps per value of the lower bound; 0: none
+    lower_bound_steps: int = 50_000  # measured Monte Carlo steps per value of the lower bound; 0: none
     value_class: str = "auto"  # links | ranks | auto (ranks where a group has two links and the stage enumerates)
 
 
@@ -99,8 +104,9 @@ def settings_from_config(cfg: dict) -> ADPSettings:
     d = ADPSettings()
     get = lambda k: cfg.get(k, getattr(d, k))  # noqa: E731
     for k in ("pairwise", "exact_check", "relative_weights"):
-        if not isinstance(get(k), bool):
-            raise ConfigError(f"solver.{k} must be true or false, got {get(k)!r}")
+        if not isinstance(get(k), bool) and not (k == "pairwise" and get(k) == "auto"):
+            raise ConfigError(f"solver.{k} must be true or false" + (" or auto" if k == "pairwise" else "")
+                              + f", got {get(k)!r}")
     tl = get("time_limit")
     return ADPSettings(
         iterations=checks.integer("solver.iterations", get("iterations"), 1, 100_000),
@@ -283,16 +289,104 @@ def stage_coefficients(links: _Links, h: ValueTables, tau: np.ndarray):
     return C0, alpha, beta
 
 
-def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray):
+def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray, method: str = "search"):
     """The additive stage games in marginal form: ``min_x max_y C0 + a.x + b.y + sum_k D_k x_k y_k``
-    with ``a = c_s + lam alpha``, ``b = -c_a``, ``D = -(lam - lam_a) alpha``. The inner max over
-    ``{0 <= y <= 1, sum y <= max_jam}`` is dualised (``min mu max_jam + sum s`` subject to
-    ``s_k + mu >= b_k + D_k x_k``, ``s, mu >= 0``), so each state is one LP in ``(x, s, mu)`` and
-    the jammer's marginals are the duals of those constraints. Returns ``(value [B], x [B, K], y [B, K])``."""
+    with ``a = c_s + lam alpha``, ``b = -c_a``, ``D = -(lam - lam_a) alpha``, over
+    ``{0 <= x <= 1, sum x <= max_tx}`` and ``{0 <= y <= 1, sum y <= max_jam}``. Returns
+    ``(value [B], x [B, K], y [B, K])``.
+
+    ``method = "search"`` (default): each player's side by :func:`marginal_minimax`, the jammer's
+    as the same problem with the roles swapped; the two values are the game's value from either
+    side, so their gap certifies the solve (rows past 1e-9 relative are re-solved by the LP, with a
+    warning). ``"lp"``: one LP per state with the inner max dualised (``min mu max_jam + sum s``
+    subject to ``s_k + mu >= b_k + D_k x_k``, ``s, mu >= 0``), the jammer's marginals its duals,
+    batched block-diagonally through HiGHS (5 to 7 times slower at K = 100; docs/adp.md)."""
     B, K = alpha.shape
     a = links.c_s + links.lam * alpha
-    b = np.broadcast_to(-links.c_a, (B, K))
+    b = np.broadcast_to(-np.asarray(links.c_a, dtype=np.float64), (B, K))
     D = -(links.lam - links.lam_a) * alpha
+    if method == "lp":
+        return _compact_stage_lp(links, C0, a, b, D)
+    checks.choice("method", method, ("search", "lp"))
+    v, x = marginal_minimax(a, b, D, links.max_tx, links.max_jam)
+    w, y = marginal_minimax(-b, -a, -D, links.max_jam, links.max_tx)  # max_y min_x f = -min_y max_x (-f)
+    bad = np.abs(v + w) > 1e-9 * (1.0 + np.abs(v) + np.abs(C0))
+    val = C0 + v
+    if bad.any():
+        warnings.warn(f"the compact stage search left a gap on {int(bad.sum())} of {B} states; "
+                      "those were re-solved by the LP", RuntimeWarning, stacklevel=2)
+        val[bad], x[bad], y[bad] = _compact_stage_lp(links, C0[bad], a[bad], b[bad], D[bad])
+    return val, x, y
+
+
+def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, cap_max: int,
+                     iterations: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """``min_{x in X} max_{y in Y} a.x + b.y + sum_k D_k x_k y_k`` for each row of ``a, b, D [B, K]``,
+    ``X = {0 <= x <= 1, sum x <= cap_min}``, ``Y = {0 <= y <= 1, sum y <= cap_max}``. Returns the
+    value ``[B]`` and a minimiser ``x [B, K]``.
+
+    The inner max is the sum of the ``cap_max`` largest positive ``b_k + D_k x_k``, which by LP
+    duality is ``min_{mu >= 0} cap_max mu + sum_k (b_k + D_k x_k - mu)^+``. So the value is
+    ``min_{mu >= 0} W(mu)`` with ``W(mu) = cap_max mu + min_{x in X} sum_k phi_k(x_k)``,
+    ``phi_k(t) = a_k t + (b_k + D_k t - mu)^+``: convex in ``mu`` (a partial minimum of a jointly
+    convex function), and for each ``mu`` a continuous knapsack of convex piecewise-linear terms.
+    Each ``phi_k`` has two pieces, slopes ``a_k + min(D_k, 0) <= a_k + max(D_k, 0)`` meeting at
+    ``t = (mu - b_k) / D_k`` clipped to ``[0, 1]``; the slopes do not depend on ``mu``, only the
+    pieces' lengths do, so the pieces are sorted once and the knapsack fills the negative ones in
+    that order up to ``cap_min`` (exact). ``W`` is minimised by golden-section search on
+    ``[0, max_k max(b_k, b_k + D_k)^+]`` (beyond it ``W`` rises with slope ``cap_max``), which
+    shrinks the bracket to 4e-14 of its width in 64 steps, and the best of the end points and ``0``
+    is kept. Any minimiser ``x`` of the knapsack at the optimal ``mu`` is optimal (its worst case
+    is at most ``W(mu*)``, the value), so the returned ``x`` is optimal to that precision."""
+    B, K = a.shape
+    slopes = np.concatenate([a + np.minimum(D, 0.0), a + np.maximum(D, 0.0)], 1)  # [B, 2K] pieces
+    order = np.argsort(slopes, axis=1, kind="stable")
+    s = np.take_along_axis(slopes, order, 1)
+    n_neg = max(1, int((s < 0).sum(1).max()))  # only pieces of negative slope are ever filled
+    order, s = order[:, :n_neg], s[:, :n_neg]
+    neg = s < 0
+    s = np.where(neg, s, 0.0)
+    link, first = order % K, order < K
+    Ds, bs = np.take_along_axis(D, link, 1), np.take_along_axis(b, link, 1)
+    nz = Ds != 0
+    inv = np.where(nz, 1.0 / np.where(nz, Ds, 1.0), 0.0)
+    off = np.where(nz, -bs * inv, 1.0)  # the first piece's length clip(mu inv + off, 0, 1); D = 0: 1
+    sign = np.where(first, 1.0, -1.0) * neg  # the second piece's length is 1 - the first's
+    base = np.where(first, 0.0, 1.0) * neg  # a piece of slope >= 0 gets length 0: never filled
+    positive_b = bool((b > 0).any())
+
+    def W(mu):
+        length = base + sign * np.clip(mu[:, None] * inv + off, 0.0, 1.0)
+        before = np.cumsum(length, 1)
+        before -= length
+        fill = np.minimum(np.maximum(cap_min - before, 0.0), length)
+        val = cap_max * mu + np.einsum("bj,bj->b", s, fill)
+        if positive_b:  # phi_k(0) = (b_k - mu)^+
+            val = val + np.maximum(b - mu[:, None], 0.0).sum(1)
+        return val, fill
+
+    lo = np.zeros(B)
+    hi = np.maximum(np.maximum(b, b + D).max(1), 0.0)
+    c, d = hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo)
+    fc, fd = W(c)[0], W(d)[0]
+    for _ in range(iterations):
+        left = fc <= fd  # convex: the minimum lies in [lo, d]
+        hi, lo = np.where(left, d, hi), np.where(left, lo, c)
+        new = np.where(left, hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo))
+        fn = W(new)[0]
+        c, d, fc, fd = np.where(left, new, d), np.where(left, c, new), np.where(left, fn, fd), np.where(left, fc, fn)
+    zero = np.zeros(B)
+    at_zero = W(zero)[0]
+    best = np.where(at_zero <= np.minimum(fc, fd), zero, np.where(fc <= fd, c, d))
+    val, fill = W(best)
+    x = np.zeros((B, K))
+    np.add.at(x, (np.arange(B)[:, None], link), fill)
+    return val, x
+
+
+def _compact_stage_lp(links: _Links, C0, a, b, D):
+    """:func:`compact_stage`'s LP form, batched block-diagonally through HiGHS."""
+    B, K = a.shape
     val, xs, ys = np.empty(B), np.empty((B, K)), np.empty((B, K))
     nv, nr = 2 * K + 1, K + 1
     for lo in range(0, B, LP_CHUNK):
@@ -677,11 +771,25 @@ def _subset_lists(game: NetworkGame, enumerate_: bool, ranked: bool = False):
     return game.transmits(), game.jams()
 
 
+def resolve_pairwise(game: NetworkGame, settings: ADPSettings) -> ADPSettings:
+    """``pairwise = auto``: pair tables where the stage games over the subset lists can be
+    enumerated (at most :data:`MAX_STAGE_CELLS` cells) and the tables fit
+    (:data:`MAX_PARAMETERS`), per-link tables otherwise (e.g. K = 20 with ``max_tx = 4``, K = 100);
+    ``true`` and ``false`` as given (``true`` is refused with its size where it does not fit)."""
+    if settings.pairwise != "auto":
+        return settings
+    m, n = _stage_cells(game)
+    G = int(np.bincount(_groups_index(game)).size)
+    fits = m * n <= MAX_STAGE_CELLS and G * game.N + (G * (G + 1) // 2) * game.N ** 2 <= MAX_PARAMETERS
+    return replace(settings, pairwise=bool(fits and game.K >= 2))
+
+
 def value_tables_for(game: NetworkGame, settings: ADPSettings) -> ValueTables:
     """Empty tables of the settings' class on ``game``. ``value_class = auto`` takes the ranked
     class where some group has two links or more and the stage games can be enumerated (pairwise
     settings and at most :data:`MAX_STAGE_CELLS` cells), the per-link class otherwise (docs/adp.md
     "Value class")."""
+    settings = resolve_pairwise(game, settings)
     gid = _groups_index(game)
     ranked = settings.value_class == "ranks"
     if settings.value_class == "auto":
@@ -779,6 +887,8 @@ def _rvi(links, h, solve_at, settings: ADPSettings, rng, average: bool, iteratio
         resid = float(np.sqrt(np.sum(w / w.sum() * (target - before) ** 2)))
         history.append({"iteration": it, "gain": gain, "occupation_gain": float(occ), "bellman_residual": resid,
                         "s": time.perf_counter() - t0})
+        _log.info("adp: iteration %d of %d, gain %.6g, occupation gain %.6g, residual %.3g, %.1f s", it, iterations,
+                  gain, occ, resid, history[-1]["s"])
         if settings.time_limit is not None and time.perf_counter() - t0 > settings.time_limit:
             break
     if n_avg:
@@ -794,6 +904,7 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
     settings = settings or ADPSettings()
     if not isinstance(game, NetworkGame):
         raise ConfigError("solver=adp plans on a network game's model: use game=network")
+    settings = resolve_pairwise(game, settings)
     t0 = time.perf_counter()
     links = _Links.of(game)
     rng = np.random.default_rng(settings.seed)
@@ -869,7 +980,7 @@ def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSet
     at that state. Returns the reply (a :class:`BestResponsePolicy`, the same protocol as
     :class:`ADPPolicy`) and its ADP gain estimate (not a bound: the reply's value against the
     opponent, estimated by Monte Carlo or exactly, is the bound)."""
-    settings = settings or ADPSettings()
+    settings = resolve_pairwise(game, settings or ADPSettings())
     player = checks.choice("player", player, ("controller", "attacker"))
     t0 = time.perf_counter()
     links = _Links.of(game)
