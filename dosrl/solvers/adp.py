@@ -55,9 +55,8 @@ from ..network_quotient import MAX_QUOTIENT_STATES, QuotientNetworkGame, quotien
 from .exact import quotient_stage, solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
-           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "marginal_minimax", "resolve_pairwise", "enumerated_stage",
-           "systematic_distribution",
-           "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
+           "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "marginal_minimax",
+           "resolve_pairwise", "enumerated_stage", "systematic_distribution", "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS", "VALUE_CLASSES",
            "ranked_stage_matrix", "value_tables_for", "exact_rows"]
 
