@@ -56,7 +56,8 @@ from .exact import quotient_stage, solve_stationary
 
 __all__ = ["ADPSettings", "settings_from_config", "ValueTables", "ADPPolicy", "BestResponsePolicy", "ADPResult",
            "solve_adp", "adp_best_response", "policies_from_tables", "compact_stage", "marginal_minimax",
-           "resolve_pairwise", "enumerated_stage", "systematic_distribution", "price_decomposition", "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
+           "resolve_pairwise", "enumerated_stage", "systematic_distribution", "price_decomposition",
+           "odoni_upper_bound", "simulate_pair", "random_network_config", "MAX_PARAMETERS",
            "MAX_STAGE_CELLS", "MAX_EXACT_ROWS", "VALUE_CLASSES",
            "ranked_stage_matrix", "value_tables_for", "exact_rows"]
 
