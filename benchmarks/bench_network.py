@@ -8,6 +8,7 @@ spaces where the exact solver does not reach, judged by exact NashConv through t
     python benchmarks/bench_network.py --curve --png /tmp/k.png --out /tmp/k.json   # the K curve only
     python benchmarks/bench_network.py --curve --no-adp --k-max 8    # its exact part (about 5 min)
     python benchmarks/bench_network.py --adp-targets --out /tmp/adp.json   # solver=adp's target rows (15 min)
+    python benchmarks/bench_network.py --adp-targets --adp-k 20,100        # ... only K = 20 and 100
 
 The K curve (``--curve``), at a fixed ``N`` (``--n``, default 10) for ``K = 1..--k-max``, in three
 families: identical links (the default plants) with ``max_tx = ceil(K / 2)``, identical links with
@@ -262,7 +263,7 @@ def adp_target_cases() -> list[tuple[str, list[str], float, float | None]]:
     ]
 
 
-def adp_targets_part() -> list:
+def adp_targets_part(ks: set[int] | None = None) -> list:
     """Each target case with solver=adp's defaults: its time (the ADP solve; with the lower bound
     where there is one; the wall clock of the whole command, exact judgement included) over its
     budget, and its NashConv in % of the value (exact) or the simulated lower bound."""
@@ -271,6 +272,8 @@ def adp_targets_part() -> list:
     print(f"{'case':>48} {'ADP s':>7} {'bound s':>8} {'wall s':>7} {'budget':>7} {'ratio':>6} "
           f"{'NashConv %':>16} {'target':>7}")
     for name, overrides, budget, target in adp_target_cases():
+        if ks is not None and int(name.split(",")[0][2:]) not in ks:
+            continue
         s = run_cli(overrides, "adp")
         if "error" in s:
             print(f"{name:>48}  error: {s['error']}", flush=True)
@@ -347,6 +350,7 @@ def main() -> None:
     ap.add_argument("--exact", action="store_true", help="only the exact solver's timings")
     ap.add_argument("--curve", action="store_true", help="only the K curve")
     ap.add_argument("--adp-targets", action="store_true", help="only solver=adp's target rows")
+    ap.add_argument("--adp-k", default=None, help="with --adp-targets: only these K (e.g. 20,100)")
     ap.add_argument("--seconds", type=float, default=600.0, help="training seconds per learner")
     ap.add_argument("--n", type=int, default=10, help="the K curve's N (default 10)")
     ap.add_argument("--k-max", type=int, default=8, help="the K curve's largest K (default 8)")
@@ -369,7 +373,8 @@ def main() -> None:
     if bad:
         ap.error(f"--families: {bad[0]!r} is not one of {list(FAMILIES)}")
     if a.adp_targets:
-        res = {"adp_targets": adp_targets_part()}
+        ks = None if a.adp_k is None else {int(k) for k in a.adp_k.split(",") if k}
+        res = {"adp_targets": adp_targets_part(ks)}
         if a.out:
             write_json(a.out, res)
         return

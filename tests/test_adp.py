@@ -361,7 +361,12 @@ def test_the_command_s_simulated_lower_bound_bounds_the_exact_nash_conv():
     (up, _), (down, _) = out["reply_values"]["attacker_reply"], out["reply_values"]["controller_reply"]
     # J(x, a') - J(c', y), each side's reply the better of the ADP one and the pair's own policy
     pair = out["value_simulated"]
-    assert out["nash_conv_lower"] == max(up, pair) - min(down, pair)
+    assert out["nash_conv_lower"] == pytest.approx(max(up, pair) - min(down, pair), rel=1e-12, abs=1e-12)
+    # the gap's standard error is the paired one (common random numbers): the estimated gap is
+    # within 4 of them of the exact gap between the same two sides
+    hi = j_a if up >= pair else exact.value
+    lo = j_c if down <= pair else exact.value
+    assert abs(out["nash_conv_lower"] - (hi - lo)) <= 4 * out["nash_conv_lower_stderr"] + 1e-12
     none = _lower_bound(game, res, adp.ADPSettings(lower_bound_steps=0))
     assert none["nash_conv_lower"] is None and "lower_bound_steps = 0" in none["bounds"]
 

@@ -100,19 +100,22 @@ def _lower_bound(game, res, settings) -> dict:
     reply_c, _ = adp_best_response(game, res.attacker, "controller", settings, n)
     _log.info("adp: replies done in %.1f s; three Monte Carlo values of %d steps", time.perf_counter() - t0,
               settings.lower_bound_steps)
-    # each simulated step solves every environment's stage game (an O(K) LP at K = 100: 2 to 3 ms),
-    # so the burn-in, paid per environment, is most of the cost: 50 environments and 3 N steps of
-    # burn-in (under the pair a link renews every few steps) instead of 100 and 10 N, 14,500 solves
-    # per value at T = 10,000 instead of 40,000 (docs/adp.md, "Exploitability")
+    # each simulated step solves every environment's stage game and the burn-in is paid per
+    # environment: 50 environments and 3 N steps of burn-in (under the pair a link renews every few
+    # steps; docs/adp.md, "Exploitability")
     T, batch, burn = settings.lower_bound_steps, min(50, settings.lower_bound_steps), 3 * game.N
-    pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed + i, burn_in=burn)
-                      for i, (c, a) in enumerate(((res.controller, res.attacker), (res.controller, reply_a),
-                                                  (reply_c, res.attacker))))
+    # one seed for the three: common random numbers (every step draws the same uniforms whatever
+    # the policies), so the gap's standard error comes from the environments' paired differences
+    pair, up, down = (lazy_network_monte_carlo(game, c, a, T=T, batch=batch, seed=seed, burn_in=burn)
+                      for c, a in ((res.controller, res.attacker), (res.controller, reply_a),
+                                   (reply_c, res.attacker)))
     # the pair's own policies are replies too: each side takes the better of the two by its estimate
     # (K = 20: the ADP controller reply cost 134.0 against the pair's own 125.4)
     hi = max((up, pair), key=lambda r: r.avg_cost)
     lo = min((down, pair), key=lambda r: r.avg_cost)
-    gap, se = hi.avg_cost - lo.avg_cost, math.hypot(hi.stderr, lo.stderr)
+    diff = hi.env_means - lo.env_means
+    gap = hi.avg_cost - lo.avg_cost
+    se = float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else float("nan")
     return {"nash_conv_lower": gap, "nash_conv_lower_stderr": se,
             "nash_conv_lower_pct": 100.0 * gap / abs(pair.avg_cost) if pair.avg_cost else None,
             "value_simulated": pair.avg_cost, "value_simulated_stderr": pair.stderr,
@@ -121,9 +124,9 @@ def _lower_bound(game, res, settings) -> dict:
                                                                                              down.stderr]},
             "bounds": (f"nash_conv_lower: J(x, a') - J(c', y) for the ADP replies or the pair's own policies, "
                        f"whichever estimate is the larger (smaller), each by Monte Carlo ({T:,} "
-                       f"steps, {batch} environments after {burn} steps of burn-in), a lower bound up to its "
-                       "standard error; no upper bound "
-                       "is certified beyond the product space or quotient")}
+                       f"steps, {batch} environments after {burn} steps of burn-in, common random numbers; the "
+                       "standard error of the paired differences), a lower bound up to its standard error; "
+                       "no upper bound is certified beyond the product space or quotient")}
 
 
 def _lower_bound_line(lower: dict) -> str:

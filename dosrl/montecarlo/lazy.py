@@ -101,7 +101,14 @@ def lazy_network_monte_carlo(game: NetworkGame, controller: SubsetPolicy, attack
     ``10 N``, several times the longest holding time the cap records). Reads only the
     per-link arrays of ``game``; never its action or state enumerations, so any ``K`` runs. The
     result has no exact prediction (``predicted_cost``, ``exact_value``: NaN); ``p_transmit``
-    and ``p_attack`` are per link; ``method`` is ``"lazy"``."""
+    and ``p_attack`` are per link; ``method`` is ``"lazy"``. Its ``env_means`` attribute holds
+    each environment's time average ``[batch]``.
+
+    Every step draws the same random numbers whatever the policies do (one uniform per
+    environment and player for :class:`SubsetPolicy` samplers that draw one, as ADP's do, and
+    ``batch x K`` for the arrivals). So two runs with one ``seed`` are coupled (common random
+    numbers), and a difference of their costs is best judged by the environments' paired
+    differences (``env_means``)."""
     for name, pol in (("controller", controller), ("attacker", attacker)):
         if not isinstance(pol, SubsetPolicy):
             raise ConfigError(f"{name} must have a sample(tau, generator) method (a SubsetPolicy), "
@@ -133,8 +140,10 @@ def lazy_network_monte_carlo(game: NetworkGame, controller: SubsetPolicy, attack
     seconds = time.perf_counter() - t0
     avg, stderr = batch_mean(total, run)
     n = run.measured
-    return build_result(
+    res = build_result(
         run, avg_cost=avg, stderr=stderr, rates=((tx / n).tolist(), (jam / n).tolist()), exact_value=float("nan"),
         lqg_constant=0.0, N=N, steps=n, simulated_steps=run.simulated, seconds=seconds, method="lazy", K=K,
         state_shape=[N] * K,
     )
+    res.env_means = (total / run.steps).cpu().numpy()
+    return res
