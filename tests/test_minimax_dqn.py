@@ -420,17 +420,17 @@ def test_the_best_pair_rule_uses_no_exact_quantity(easy_game, monkeypatch):
                       (dosrl.evaluate, "nash_conv"), (dosrl.stochastic_game, "solve")]:
         monkeypatch.setattr(mod, name, refuse)
     learner.refresh()
-    good = [t.clone() for t in learner.best_tables]
+    good = learner.best_V.clone()
     x_good, y_good = learner.policy()
     # the kept iterate is the one of smaller held-out residual, the current or the one kept before
-    assert learner.best_residual == learner.held_out_residual(good) <= learner.held_out_residual(learner.value.tables)
+    assert learner.best_residual == learner.held_out_residual(good) <= learner.held_out_residual(learner.V)
     # a worse iterate: the kept one stays, and so does its pair
-    learner.value.tables = [t + 50.0 * torch.arange(t.numel(), dtype=torch.float64) ** 1.5 for t in good]
+    learner.V = good + 50.0 * torch.arange(good.numel(), dtype=torch.float64) ** 1.5
     learner.x, learner.y = torch.full_like(learner.x, 0.5), torch.full_like(learner.y, 0.5)
-    worse = learner.held_out_residual(learner.value.tables)
+    worse = learner.held_out_residual(learner.V)
     assert worse > learner.held_out_residual(good)
     learner._choose_best()
-    assert all(torch.equal(t, u) for t, u in zip(learner.best_tables, good))
+    assert torch.equal(learner.best_V, good)
     x, y = learner.policy()
     assert abs(x - x_good).max() < 1e-9 and abs(y - y_good).max() < 1e-9
 
@@ -449,6 +449,38 @@ def test_factored_checkpoint_round_trip(easy_game):
         fitted.load_state_dict(half.state_dict())
 
 
+def test_a_checkpoint_of_the_value_as_a_list_of_one_table_resumes_with_the_same_numbers(easy_game):
+    """Checkpoints written before the value was one tensor hold it under "tables" and the kept
+    iterate under "best_tables", each a list of one table: such a state loads to the same value,
+    kept iterate and pair, and its resume ends where the uninterrupted run does."""
+    full = _factored_run(easy_game, 80_000)
+    half = _factored_run(easy_game, 40_000)
+    new = half.state_dict()
+    assert torch.equal(new["value"], half.V) and torch.equal(new["best_value"], half.best_V)
+    old = {k: v for k, v in new.items() if k not in ("value", "best_value")}
+    old["tables"], old["best_tables"] = [half.V.clone()], [half.best_V.clone()]
+    c = MinimaxDQN(SchedulingGameEnv(easy_game, seed=7), DQNSettings(**FACTORED))
+    c.load_state_dict(old)
+    assert torch.equal(c.V, half.V) and torch.equal(c.best_V, half.best_V)
+    assert all(torch.equal(a, b) for a, b in zip(c.returned_pair(), half.returned_pair()))
+    np.testing.assert_array_equal(c.stage_values(), half.stage_values())
+    assert (c.rho, c.best_residual, c.env_steps) == (half.rho, half.best_residual, half.env_steps)
+    while c.env_steps < 80_000:
+        c.update()
+    (xa, ya), (xc, yc) = full.policy(), c.policy()
+    assert (xa == xc).all() and (ya == yc).all() and full.value_estimate == c.value_estimate
+    assert torch.equal(full.V, c.V) and torch.equal(full.best_V, c.best_V)
+    # each old key goes to its own place: a kept iterate unlike the value (the runs above keep
+    # their converged value) reads the same from either format
+    kept = half.V + torch.arange(half.V.numel(), dtype=torch.float64)
+    both = [MinimaxDQN(SchedulingGameEnv(easy_game), DQNSettings(**FACTORED)) for _ in range(2)]
+    both[0].load_state_dict({**old, "best_tables": [kept.clone()]})
+    both[1].load_state_dict({**new, "best_value": kept.clone()})
+    for learner in both:
+        assert torch.equal(learner.V, half.V) and torch.equal(learner.best_V, kept)
+    np.testing.assert_array_equal(both[0].stage_values(), both[1].stage_values())
+
+
 def test_an_old_fitted_checkpoint_resumes_with_algorithm_fitted():
     from dosrl.solvers.minimax_dqn import FACTORED_KEYS
 
@@ -463,7 +495,7 @@ def test_factored_on_a_network_learns_a_table_and_refuses_a_too_large_one():
     g = build_model(["game=network", "game.plants=[null,null,null]", "game.N=5", "game.symmetry=off"],
                     warn=False)[1]
     learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), DQNSettings(**{**FACTORED, "solve_every": 30_000}))
-    assert learner.sym is None and learner.value.size == 125  # symmetry = off: the product states
+    assert learner.sym is None and learner.V.shape == (125,)  # symmetry = off: the product states
     while learner.env_steps < 90_000:
         learner.update()
     x, y = learner.policy()
@@ -573,7 +605,7 @@ def test_identical_links_give_a_symmetric_pair_from_pooled_estimates():
 
     g = _network()
     learner = MinimaxDQN(SchedulingGameEnv(g, seed=1), DQNSettings(**{**FACTORED, "solve_every": 30_000}))
-    assert learner.sym is not None and learner.value.size == 35
+    assert learner.sym is not None and learner.V.shape == (35,)
     while learner.env_steps < 90_000:
         learner.update()
     x, y = learner.policy()
@@ -640,7 +672,7 @@ def test_the_symmetric_learner_reproduces_resumes_and_its_best_pair_rule_uses_no
         monkeypatch.setattr(mod, name, refuse)
     learner = runs[0]
     learner.refresh()
-    assert learner.best_residual == learner.held_out_residual(learner.best_tables)
+    assert learner.best_residual == learner.held_out_residual(learner.best_V)
 
 
 def test_factored_refresh_reaches_the_fixed_point_of_its_estimate_on_a_deep_game():
@@ -656,7 +688,7 @@ def test_factored_refresh_reaches_the_fixed_point_of_its_estimate_on_a_deep_game
     learner = _factored_run(game, 60_000)
     learner.refresh()
     apply, nxt, q = learner.operator(learner.model)
-    V = learner.value()
+    V = learner.V
     TV = matrix_game.solve_stage(apply(V), learner.forced)[0]
     assert float((TV - V).max() - (TV - V).min()) <= 1e-6 * abs(learner.rho)
     # the evaluation of the pair, against a dense solve of the same chain

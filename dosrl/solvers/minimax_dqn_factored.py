@@ -4,16 +4,16 @@ The learner estimates the game's factored law from the transitions it has observ
 else (:class:`FactoredModel`): which links' packets arrived (link ``k`` arrived when its holding
 time went to 0) in every joint action ``(i, j)``, pooled over the states, since in this family the
 arrival law depends on the actions alone; and the stage cost as ``a(i, j) + sum_k g_k(tau_k')``,
-fitted by least squares on running sums. Its value function is one table over the states it
-sweeps (:class:`TableValue`): every sweep solves the stage game of every state anyway, so a
-table costs less than the sweep, and the per-link-plus-pairwise class it replaced could not hold
-the relative values of deep networks (``docs/learners/minimax_dqn.md``, "Networks"). Where the
-environment declares exchangeable links (:class:`LinkSymmetry`), the states are the sorted
-representatives, the estimates are pooled over the permutations of a group, and the pair is
-symmetric. Every target is an exact expectation under the estimate, so the sampling noise is
-averaged over the whole run, not over a buffer. A held-out share of the transitions estimates a
-second model; the pair the learner returns is the iterate with the smallest Bellman residual
-under it (model-free: no exact quantity). The design and its measurements:
+fitted by least squares on running sums. Its value function ``V`` is one float64 table over the
+states it sweeps, set to each sweep's target exactly: every sweep solves the stage game of every
+state anyway, so a table costs less than the sweep, and the per-link-plus-pairwise class it
+replaced could not hold the relative values of deep networks (``docs/learners/minimax_dqn.md``,
+"Networks"). Where the environment declares exchangeable links (:class:`LinkSymmetry`), the
+states are the sorted representatives, the estimates are pooled over the permutations of a
+group, and the pair is symmetric. Every target is an exact expectation under the estimate, so
+the sampling noise is averaged over the whole run, not over a buffer. A held-out share of the
+transitions estimates a second model; the pair the learner returns is the iterate with the
+smallest Bellman residual under it (model-free: no exact quantity). The design and its measurements:
 ``docs/learners/minimax_dqn.md`` (section "The factored algorithm").
 """
 
@@ -31,7 +31,7 @@ from .. import matrix_game
 from ..errors import ConfigError
 from .learning import SamplingLearner, exploring_restarts, forced_from_masks, memory_bytes, sample_actions
 
-__all__ = ["FactoredModel", "FactoredMinimaxQ", "TableValue", "LinkSymmetry", "check_stage_size", "BYTES_PER_CELL"]
+__all__ = ["FactoredModel", "FactoredMinimaxQ", "LinkSymmetry", "check_stage_size", "BYTES_PER_CELL"]
 
 # the stage matrices of every state (float64) and the batched stage solver's working set, plus the
 # successor table [S, 2^K]: what one sweep holds at once
@@ -170,31 +170,6 @@ class FactoredModel:
         for k, v in state.items():
             if v is not None:
                 getattr(self, k).copy_(v)
-
-
-class TableValue:
-    """``V``: one table over the learner's states (product states, or the representatives of
-    :class:`LinkSymmetry`), fitted to its target exactly. Every sweep solves the stage game of
-    every state, so the table is smaller than what a sweep holds; the per-link-plus-pairwise
-    class of tables over ``(tau_k, tau_l)`` it replaced (``K >= 3``) ends at 47% NashConv on
-    K = 3, N = 30 even under the exact model (docs/learners/minimax_dqn.md, "Networks")."""
-
-    exact = True  # the class holds every function of the state
-
-    def __init__(self, n_states: int, device):
-        self.index = [torch.arange(n_states, device=device)]
-        self.size = n_states
-        self.tables = [torch.zeros(n_states, dtype=torch.float64, device=device)]
-
-    def __call__(self) -> torch.Tensor:
-        return self.tables[0][self.index[0]]
-
-    def anchor(self) -> None:
-        """Shift the function so that ``V(0) = 0``."""
-        self.tables[0] = self.tables[0] - float(self.tables[0][self.index[0][0]])
-
-    def fit(self, target: torch.Tensor, weight: torch.Tensor, cycles: int) -> None:
-        self.tables[0] = torch.zeros_like(self.tables[0]).index_copy_(0, self.index[0], target)
 
 
 class LinkSymmetry:
@@ -345,7 +320,14 @@ class LinkSymmetry:
 
 
 class FactoredMinimaxQ(SamplingLearner):
-    """The learner, built from the environment alone (its model-free transition sampler)."""
+    """The learner, built from the environment alone (its model-free transition sampler).
+
+    Its value ``V [S]`` (float64) is one table over the learner's states (the product states, or
+    the representatives of :class:`LinkSymmetry`), relative: ``V(0) = 0``. Each sweep sets it to
+    its target exactly, since a table holds every function of the state; the per-link-plus-
+    pairwise class of tables over ``(tau_k, tau_l)`` it replaced ended at 47% NashConv on K = 3,
+    N = 30 even under the exact model (docs/learners/minimax_dqn.md, "Networks"). ``best_V`` is
+    the iterate the best-pair rule keeps (:meth:`_choose_best`)."""
 
     algorithm = "factored"
 
@@ -371,8 +353,8 @@ class FactoredMinimaxQ(SamplingLearner):
         S_learn = self.all_taus.shape[0]
         self.model = FactoredModel(K, self.N, m * n, self.device)
         self.held_out = FactoredModel(K, self.N, m * n, self.device)
-        self.value = TableValue(S_learn, self.device)
-        self.best_tables = [t.clone() for t in self.value.tables]
+        self.V = torch.zeros(S_learn, dtype=torch.float64, device=self.device)
+        self.best_V = self.V.clone()
         self.best_residual = math.inf
         self.tau = torch.randint(0, S, (s.n_envs,), generator=self.gen, device=self.device)
         self.x = torch.full((S_learn, m), 1.0 / m, dtype=torch.float64, device=self.device)
@@ -458,10 +440,10 @@ class FactoredMinimaxQ(SamplingLearner):
         shrink the Bellman residual, a damped sweep; then the best-pair rule on the held-out
         transitions."""
         s = self.settings
-        S = self.value.size  # the states swept
+        S = self.V.numel()  # the states swept
         apply, nxt, q = self.operator(self.model)
         Q0 = apply(torch.zeros(S, dtype=torch.float64, device=self.device))
-        V = self.value()
+        V = self.V
         Vq, x, y = self._solve(apply(V))
         span = lambda d: float(d.max() - d.min())  # noqa: E731
         converged, sweeps = False, self.sweeps_per_refresh
@@ -478,13 +460,10 @@ class FactoredMinimaxQ(SamplingLearner):
             # some links fill the factor in (5 s a solve at K = 4, N = 30 against 0.1 s a sweep)
             W = self._evaluate(x, y, nxt, q, Q0) if self.K == 1 else None
             Wq, wx, wy = (None, None, None) if W is None else self._solve(apply(W))
-            if W is not None and span(Wq - W) < span(Vq - V):
-                self.value.fit(W, self.weight, s.backfit_cycles)
-            else:
-                self.value.fit(V + DAMPING * (Vq - rho - V), self.weight, s.backfit_cycles)
-            self.value.anchor()  # relative values: V(0) = 0 pins the level (and the discounted variant's)
+            target = W if W is not None and span(Wq - W) < span(Vq - V) else V + DAMPING * (Vq - rho - V)
+            # relative values: V(0) = 0 pins the level (and the discounted variant's)
+            self.V = V = target - float(target[0])
             self.grad_steps += 1
-            V = self.value()
             Vq, x, y = (Wq, wx, wy) if W is not None and torch.equal(V, W) else self._solve(apply(V))
         self.x, self.y, self.rho = x, y, float(self.weight @ (Vq - V))
         self._play()
@@ -499,17 +478,16 @@ class FactoredMinimaxQ(SamplingLearner):
         env step sampled since the last refresh (``solve_every / S`` sweeps, at least
         ``MIN_SWEEPS``, ``S`` the states swept), so that solving does not starve sampling; the
         sweeps carry on from where the last refresh left ``V``."""
-        return max(MIN_SWEEPS, min(self.settings.sweeps, self.settings.solve_every // self.value.size))
+        return max(MIN_SWEEPS, min(self.settings.sweeps, self.settings.solve_every // self.V.numel()))
 
-    def held_out_residual(self, tables: list[torch.Tensor]) -> float:
-        """The Bellman residual of the value ``tables`` under the model of the held-out
+    def held_out_residual(self, V: torch.Tensor) -> float:
+        """The Bellman residual of the value ``V`` under the model of the held-out
         transitions alone: ``sum_s mu(s) |T V - V - rho| / |rho|``, ``mu`` the pair's stationary
         law under the estimate, ``rho`` the level it weighs (a model-free criterion: samples
         only, never the exact game)."""
         if self.held_out.samples == 0:
             return math.inf
         apply, _, _ = self.operator(self.held_out)
-        V = sum(t[i] for t, i in zip(tables, self.value.index))
         diff = self._solve(apply(V))[0] - V
         rho = float(self.mu @ diff)
         return float(self.mu @ (diff - rho).abs()) / max(abs(rho), 1e-12)
@@ -520,17 +498,16 @@ class FactoredMinimaxQ(SamplingLearner):
         point of the newest estimate, to the tolerance) replaces the kept one: its held-out
         residual is then the held-out estimate's own noise, and an older iterate won on it by
         chance (docs/learners/minimax_dqn.md, "Policy evaluation steps")."""
-        now = self.held_out_residual(self.value.tables)
-        best = self.held_out_residual(self.best_tables) if self.best_residual < math.inf else math.inf
+        now = self.held_out_residual(self.V)
+        best = self.held_out_residual(self.best_V) if self.best_residual < math.inf else math.inf
         self.last_residual = now
         if converged or now <= best or not math.isfinite(best):
-            self.best_tables, self.best_residual = [t.clone() for t in self.value.tables], now
+            self.best_V, self.best_residual = self.V.clone(), now
             self._returned = (self.x, self.y)
         else:
             self.best_residual = best
             apply, _, _ = self.operator(self.model)
-            V = sum(t[i] for t, i in zip(self.best_tables, self.value.index))
-            _, bx, by = self._solve(apply(V))
+            _, bx, by = self._solve(apply(self.best_V))
             self._returned = (bx, by)
 
     # -- the Learner protocol --------------------------------------------------------------------
@@ -552,8 +529,7 @@ class FactoredMinimaxQ(SamplingLearner):
 
     def stage_values(self) -> np.ndarray:
         apply, _, _ = self.operator(self.model)
-        V = sum(t[i] for t, i in zip(self.best_tables, self.value.index))
-        Q = apply(V) - (self.rho if math.isfinite(self.rho) else 0.0)
+        Q = apply(self.best_V) - (self.rho if math.isfinite(self.rho) else 0.0)
         return (Q if self.sym is None else self.sym.expand_stage(Q)).cpu().numpy()
 
     @property
@@ -590,8 +566,7 @@ class FactoredMinimaxQ(SamplingLearner):
     def state_dict(self) -> dict:
         x, y = self.returned_pair()
         return {"algorithm": self.algorithm, "model": self.model.state_dict(), "held_out": self.held_out.state_dict(),
-                "tables": [t.cpu().clone() for t in self.value.tables],
-                "best_tables": [t.cpu().clone() for t in self.best_tables],
+                "value": self.V.cpu().clone(), "best_value": self.best_V.cpu().clone(),
                 "behaviour": (self.x.cpu().clone(), self.y.cpu().clone()),
                 "returned": (x.cpu().clone(), y.cpu().clone()), "weight": self.weight.cpu().clone(),
                 "mu": self.mu.cpu().clone(),
@@ -607,8 +582,11 @@ class FactoredMinimaxQ(SamplingLearner):
         self.model.load_state_dict(state["model"])
         self.held_out.load_state_dict(state["held_out"])
         to = lambda t: t.to(self.device, torch.float64)  # noqa: E731
-        self.value.tables = [to(t) for t in state["tables"]]
-        self.best_tables = [to(t) for t in state["best_tables"]]
+        if "value" in state:
+            V, best = state["value"], state["best_value"]
+        else:  # written before the value was one tensor: "tables", "best_tables", lists of one table
+            (V,), (best,) = state["tables"], state["best_tables"]
+        self.V, self.best_V = to(V), to(best)
         self.x, self.y = (to(t) for t in state["behaviour"])
         self._play()
         self._returned = tuple(to(t) for t in state["returned"])
