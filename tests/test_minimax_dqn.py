@@ -675,6 +675,20 @@ def test_the_symmetric_learner_reproduces_resumes_and_its_best_pair_rule_uses_no
     assert learner.best_residual == learner.held_out_residual(learner.best_V)
 
 
+def test_the_evaluation_step_gives_way_on_a_chain_of_several_recurrent_classes(easy_game):
+    """A pair whose estimated chain keeps every state where it is has no single level: its
+    evaluation is refused (None, so the refresh takes the damped sweep), while a chain that
+    always returns to state 0 is evaluated (zero stage cost: all relative values 0)."""
+    learner = MinimaxDQN(SchedulingGameEnv(easy_game, seed=1), DQNSettings(**FACTORED))
+    S, m, n = learner.shape
+    q, Q0 = torch.ones(m * n, 1, dtype=torch.float64), torch.zeros(S, m, n, dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scipy's warning on the singular system
+        assert learner._evaluate(learner.x, learner.y, torch.arange(S).view(S, 1), q, Q0) is None
+    W = learner._evaluate(learner.x, learner.y, torch.zeros(S, 1, dtype=torch.int64), q, Q0)
+    assert torch.equal(W, torch.zeros(S, dtype=torch.float64))
+
+
 def test_factored_refresh_reaches_the_fixed_point_of_its_estimate_on_a_deep_game():
     """A game whose equilibrium waits ~220 steps before transmitting: the pair's chain cycles
     through the holding times, where damped sweeps alone move ~1 state per sweep and oscillated

@@ -25,10 +25,10 @@ from itertools import combinations_with_replacement
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.sparse.linalg import spsolve
 
 from .. import matrix_game
 from ..errors import ConfigError
+from ..stochastic_game import chain_values
 from .learning import SamplingLearner, exploring_restarts, forced_from_masks, memory_bytes, sample_actions
 
 __all__ = ["FactoredModel", "FactoredMinimaxQ", "LinkSymmetry", "check_stage_size", "BYTES_PER_CELL"]
@@ -420,19 +420,20 @@ class FactoredMinimaxQ(SamplingLearner):
         return mu / mu.sum()
 
     def _evaluate(self, x: torch.Tensor, y: torch.Tensor, nxt: torch.Tensor, q: torch.Tensor,
-                  Q0: torch.Tensor) -> torch.Tensor:
+                  Q0: torch.Tensor) -> torch.Tensor | None:
         """The pair's own relative values under the estimate, solved exactly (one sparse linear
-        system): ``V = c_pi - rho + eta P_pi V``, ``V(0) = 0``; ``Q0`` is the operator at ``V = 0``."""
+        system, :func:`~dosrl.stochastic_game.chain_values`: arrays in, arrays out, no game):
+        ``V = c_pi - rho + eta P_pi V``, ``V(0) = 0``; ``Q0`` is the operator at ``V = 0``. None
+        where the estimated chain has several recurrent classes (the sweep steps instead)."""
         S, (_, m, n) = x.shape[0], self.shape
         c = torch.einsum("si,sij,sj->s", x, Q0, y).cpu().numpy()
         P = torch.einsum("si,sj,ijr->sr", x, y, q.view(m, n, -1)).cpu().numpy()
-        A = sp.identity(S, format="csr") - self.eta * sp.csr_matrix(
-            (P.ravel(), (np.repeat(np.arange(S), P.shape[1]), nxt.cpu().numpy().ravel())), shape=(S, S))
-        A = A.tolil()
-        A[:, 0] = 1.0  # V(0) = 0, so its column carries the level rho instead
-        z = spsolve(A.tocsc(), c)
-        z[0] = 0.0
-        return torch.as_tensor(z, dtype=torch.float64, device=x.device)
+        P = sp.csr_array((P.ravel(), (np.repeat(np.arange(S), P.shape[1]), nxt.cpu().numpy().ravel())), shape=(S, S))
+        try:
+            _, u = chain_values(c, P, self.eta)
+        except ValueError:
+            return None
+        return torch.as_tensor(u, dtype=torch.float64, device=x.device)
 
     def refresh(self) -> None:
         """Relative value iteration under the model estimated from every transition so far,
