@@ -266,6 +266,11 @@ def test_pairwise_auto_takes_pairs_only_where_the_stage_games_enumerate():
     assert adp.resolve_pairwise(big, adp.ADPSettings(pairwise=False)).pairwise is False
     assert not adp.value_tables_for(big, adp.ADPSettings()).pairwise
     assert adp.value_tables_for(small, adp.ADPSettings()).ranked  # identical links, pairs: ranked tables
+    # 70 identical links, max_tx = max_jam = 1: the stage games enumerate (71 x 71 cells) but ranked
+    # pair tables would need 70 * 71 / 2 * 900 = 2.2M parameters: auto keeps unary ranked-free tables
+    many = dosrl.make_network_game([PLANT] * 70, N=30, max_tx=1, max_jam=1, warn=False)
+    assert adp.resolve_pairwise(many, adp.ADPSettings()).pairwise is False
+    assert adp.value_tables_for(many, adp.ADPSettings()).n_params <= adp.MAX_PARAMETERS
 
 
 def test_large_games_build_lazily():
@@ -392,6 +397,39 @@ def test_marginal_minimax_is_the_subset_matrix_game(seed):
         # x is a minimiser: the jammer's best reply to it (the cap_max largest positive b + D x) gains no more than v
         worst = (a * x).sum(1) + np.sort(np.maximum(b + D * x, 0.0), 1)[:, ::-1][:, :cap_max].sum(1)
         assert np.all(worst <= v_full + tol)
+
+
+def test_marginal_minimax_edge_cases():
+    # cap_max = 0 (no jams): the minimum lies at the search's upper end, which is evaluated
+    v, x = adp.marginal_minimax(np.array([[-1e-9]]), np.array([[1.0]]), np.array([[1e-9]]), 1, 0)
+    assert v[0] == pytest.approx(-1e-9, rel=1e-12) and x[0, 0] == pytest.approx(1.0, abs=1e-12)
+    # one link whose kink lies far beyond the others (1e10): the bracket is the cap_max-th largest
+    a = np.array([[-1.0, -1.3, -0.7, -2.0, 1e10]])
+    b = np.array([[0.5, -0.2, 0.9, -1.0, -1.0]])
+    D = np.array([[2.0, 3.0, 1.5, 2.5, 1e10]])
+    v, x = adp.marginal_minimax(a, b, D, 2, 1)
+    T = np.array([s for s in itertools.product([0, 1], repeat=5) if sum(s) <= 2], float)
+    J = np.array([s for s in itertools.product([0, 1], repeat=5) if sum(s) <= 1], float)
+    Q = (T @ a[0])[:, None] + (J @ b[0])[None, :] + np.einsum("ik,jk,k->ij", T, J, D[0])
+    # the row player's LP on the unscaled matrix (matrix_game scales by the spread, 1e10 here,
+    # and is accurate to 1e-10 of it: too coarse for this check)
+    from scipy.optimize import linprog
+
+    m, n = Q.shape
+    res = linprog(np.r_[np.zeros(m), 1.0], A_ub=np.c_[Q.T, -np.ones(n)], b_ub=np.zeros(n),
+                  A_eq=np.r_[np.ones(m), 0.0][None], b_eq=[1.0], bounds=[(0, None)] * m + [(None, None)],
+                  method="highs")
+    assert v[0] == pytest.approx(res.fun, rel=1e-9)
+
+
+def test_compact_stage_survives_a_vanishing_coefficient():
+    # alpha = -1e-311: 1 / D overflows; such a link is taken as D = 0 and the value stays finite
+    game = hetero(K=2, max_tx=1, max_jam=1)
+    links = adp._Links.of(game)
+    C0, al = np.zeros(1), np.array([[-1e-311, -5.0]])
+    v, _, _ = adp.compact_stage(links, C0, al)
+    v_lp, _, _ = adp.compact_stage(links, C0, al, method="lp")
+    assert np.isfinite(v).all() and v[0] == pytest.approx(v_lp[0], rel=1e-12)
 
 
 def test_compact_stage_search_agrees_with_the_lp():

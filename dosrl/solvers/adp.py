@@ -300,7 +300,7 @@ def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray, method: str 
     side, so their gap certifies the solve (rows past 1e-9 relative are re-solved by the LP, with a
     warning). ``"lp"``: one LP per state with the inner max dualised (``min mu max_jam + sum s``
     subject to ``s_k + mu >= b_k + D_k x_k``, ``s, mu >= 0``), the jammer's marginals its duals,
-    batched block-diagonally through HiGHS (5 to 7 times slower at K = 100; docs/adp.md)."""
+    batched block-diagonally through HiGHS (5.4 to 6.3 times slower at K = 100; docs/adp.md)."""
     B, K = alpha.shape
     a = links.c_s + links.lam * alpha
     b = np.broadcast_to(-np.asarray(links.c_a, dtype=np.float64), (B, K))
@@ -310,7 +310,7 @@ def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray, method: str 
     checks.choice("method", method, ("search", "lp"))
     v, x = marginal_minimax(a, b, D, links.max_tx, links.max_jam)
     w, y = marginal_minimax(-b, -a, -D, links.max_jam, links.max_tx)  # max_y min_x f = -min_y max_x (-f)
-    bad = np.abs(v + w) > 1e-9 * (1.0 + np.abs(v) + np.abs(C0))
+    bad = ~(np.abs(v + w) <= 1e-9 * (1.0 + np.abs(v) + np.abs(C0)))  # NaN counts as a gap
     val = C0 + v
     if bad.any():
         warnings.warn(f"the compact stage search left a gap on {int(bad.sum())} of {B} states; "
@@ -320,7 +320,7 @@ def compact_stage(links: _Links, C0: np.ndarray, alpha: np.ndarray, method: str 
 
 
 def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, cap_max: int,
-                     iterations: int = 64) -> tuple[np.ndarray, np.ndarray]:
+                     iterations: int = 72) -> tuple[np.ndarray, np.ndarray]:
     """``min_{x in X} max_{y in Y} a.x + b.y + sum_k D_k x_k y_k`` for each row of ``a, b, D [B, K]``,
     ``X = {0 <= x <= 1, sum x <= cap_min}``, ``Y = {0 <= y <= 1, sum y <= cap_max}``. Returns the
     value ``[B]`` and a minimiser ``x [B, K]``.
@@ -333,10 +333,12 @@ def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, 
     Each ``phi_k`` has two pieces, slopes ``a_k + min(D_k, 0) <= a_k + max(D_k, 0)`` meeting at
     ``t = (mu - b_k) / D_k`` clipped to ``[0, 1]``; the slopes do not depend on ``mu``, only the
     pieces' lengths do, so the pieces are sorted once and the knapsack fills the negative ones in
-    that order up to ``cap_min`` (exact). ``W`` is minimised by golden-section search on
-    ``[0, max_k max(b_k, b_k + D_k)^+]`` (beyond it ``W`` rises with slope ``cap_max``), which
-    shrinks the bracket to 4e-14 of its width in 64 steps, and the best of the end points and ``0``
-    is kept. Any minimiser ``x`` of the knapsack at the optimal ``mu`` is optimal (its worst case
+    that order up to ``cap_min`` (exact). ``W`` is minimised over ``[0, the cap_max-th largest
+    max(b_k, b_k + D_k)^+]`` (beyond it at most ``cap_max - 1`` hinges are active for any ``x``, so
+    ``W`` rises with slope at least 1) by golden-section search on ``log(mu + s)``, ``s`` 1e-12 of
+    that end: ``W`` is unimodal in it, and 72 steps leave a bracket of 1e-15 of the log range, a
+    relative precision in ``mu`` whatever the scales of the links. The best of ``0``, the bracket's
+    ends and probes, and the upper end is kept. Any minimiser ``x`` of the knapsack at the optimal ``mu`` is optimal (its worst case
     is at most ``W(mu*)``, the value), so the returned ``x`` is optimal to that precision."""
     B, K = a.shape
     slopes = np.concatenate([a + np.minimum(D, 0.0), a + np.maximum(D, 0.0)], 1)  # [B, 2K] pieces
@@ -348,7 +350,7 @@ def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, 
     s = np.where(neg, s, 0.0)
     link, first = order % K, order < K
     Ds, bs = np.take_along_axis(D, link, 1), np.take_along_axis(b, link, 1)
-    nz = Ds != 0
+    nz = np.abs(Ds) > 1e-300  # below, 1 / D overflows: such a link's kink is taken as absent (D = 0)
     inv = np.where(nz, 1.0 / np.where(nz, Ds, 1.0), 0.0)
     off = np.where(nz, -bs * inv, 1.0)  # the first piece's length clip(mu inv + off, 0, 1); D = 0: 1
     sign = np.where(first, 1.0, -1.0) * neg  # the second piece's length is 1 - the first's
@@ -365,19 +367,31 @@ def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, 
             val = val + np.maximum(b - mu[:, None], 0.0).sum(1)
         return val, fill
 
-    lo = np.zeros(B)
-    hi = np.maximum(np.maximum(b, b + D).max(1), 0.0)
+    # past the cap_max-th largest max_t (b_k + D_k t)^+ at most cap_max - 1 hinges can be active,
+    # so W rises with slope >= 1 there (with cap_max = 0, past the largest, W is flat)
+    top = np.sort(np.maximum(np.maximum(b, b + D), 0.0), axis=1)[:, ::-1]
+    top_mu = top[:, min(cap_max, K) - 1] if cap_max >= 1 else top[:, 0]
+    # the search runs on u = log(mu + s): W is convex, so unimodal in u too, and the bracket then
+    # shrinks relative to mu (a far kink, 1e10 beside an optimum near 1, costs no precision)
+    shift = np.maximum(1e-12 * top_mu, 1e-300)
+    lo, hi = np.log(shift), np.log(top_mu + shift)
+
+    def W_u(u):
+        return W(np.maximum(np.exp(u) - shift, 0.0))[0]
+
     c, d = hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo)
-    fc, fd = W(c)[0], W(d)[0]
+    fc, fd = W_u(c), W_u(d)
     for _ in range(iterations):
-        left = fc <= fd  # convex: the minimum lies in [lo, d]
+        left = fc <= fd  # unimodal: the minimum lies in [lo, d]
         hi, lo = np.where(left, d, hi), np.where(left, lo, c)
         new = np.where(left, hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo))
-        fn = W(new)[0]
+        fn = W_u(new)
         c, d, fc, fd = np.where(left, new, d), np.where(left, c, new), np.where(left, fn, fd), np.where(left, fc, fn)
-    zero = np.zeros(B)
-    at_zero = W(zero)[0]
-    best = np.where(at_zero <= np.minimum(fc, fd), zero, np.where(fc <= fd, c, d))
+    # 0, the bracket's ends and its probes: a minimum on a flat stretch or at an end is kept
+    mus = np.maximum(np.exp(np.stack([lo, c, d, hi], 1)) - shift[:, None], 0.0)
+    mus = np.concatenate([np.zeros((B, 1)), mus, top_mu[:, None]], 1)
+    at = np.stack([W(mus[:, j])[0] for j in range(mus.shape[1])], 1)
+    best = mus[np.arange(B), np.argmin(at, 1)]
     val, fill = W(best)
     x = np.zeros((B, K))
     np.add.at(x, (np.arange(B)[:, None], link), fill)
@@ -779,8 +793,14 @@ def resolve_pairwise(game: NetworkGame, settings: ADPSettings) -> ADPSettings:
     if settings.pairwise != "auto":
         return settings
     m, n = _stage_cells(game)
-    G = int(np.bincount(_groups_index(game)).size)
-    fits = m * n <= MAX_STAGE_CELLS and G * game.N + (G * (G + 1) // 2) * game.N ** 2 <= MAX_PARAMETERS
+    gid = _groups_index(game)
+    enumerable = m * n <= MAX_STAGE_CELLS
+    # the slots the tables would have: every link where they are ranked (value_class ranks, or
+    # auto with a group of two links and enumerable stage games), else one per group
+    ranked = settings.value_class == "ranks" or (settings.value_class == "auto" and enumerable
+                                                 and bool(np.bincount(gid).max() >= 2))
+    slots = game.K if ranked else int(gid.max()) + 1
+    fits = enumerable and slots * game.N + (slots * (slots + 1) // 2) * game.N ** 2 <= MAX_PARAMETERS
     return replace(settings, pairwise=bool(fits and game.K >= 2))
 
 
