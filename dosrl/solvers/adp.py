@@ -338,8 +338,9 @@ def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, 
     ``W`` rises with slope at least 1) by golden-section search on ``log(mu + s)``, ``s`` 1e-12 of
     that end: ``W`` is unimodal in it, and 72 steps leave a bracket of 1e-15 of the log range, a
     relative precision in ``mu`` whatever the scales of the links. The best of ``0``, the bracket's
-    ends and probes, and the upper end is kept. Any minimiser ``x`` of the knapsack at the optimal ``mu`` is optimal (its worst case
-    is at most ``W(mu*)``, the value), so the returned ``x`` is optimal to that precision."""
+    ends and probes, and the upper end is kept. Any minimiser ``x`` of the knapsack at the optimal
+    ``mu`` is optimal (its worst case is at most ``W(mu*)``, the value), so the returned ``x`` is
+    optimal to that precision."""
     B, K = a.shape
     slopes = np.concatenate([a + np.minimum(D, 0.0), a + np.maximum(D, 0.0)], 1)  # [B, 2K] pieces
     order = np.argsort(slopes, axis=1, kind="stable")
