@@ -55,6 +55,7 @@ __all__ = [
     "is_network_config",
     "MAX_EXACT_STATES",
     "MAX_EXACT_CELLS",
+    "MAX_REPLY_ENTRIES",
 ]
 
 OBJECTIVES = ("average", "discounted")
@@ -66,6 +67,11 @@ SYMMETRY = ("auto", "on", "off")
 # sizes (a few GB) it is refused; learners (solver=minimax_dqn) take over.
 MAX_EXACT_STATES = 200_000
 MAX_EXACT_CELLS = 20_000_000
+# An exact best response (NashConv) builds its reply MDP: S k R transition entries (k the
+# player's actions), about 25 bytes each with the dense [S, k, R] probabilities (measured: 7.8 GB
+# at peak for 3.1e8 entries, K = 6, N = 20, max_tx = 3, max_jam = 2 on the quotient). Past this
+# (about 10 GB) it is refused with its size.
+MAX_REPLY_ENTRIES = 400_000_000
 
 
 def action_bitmasks(K: int, max_size: int) -> np.ndarray:
@@ -242,6 +248,22 @@ class NetworkGame(PairAnalysis):
                 f"({cells:,} stage-game cells): too large for the exact solver (at most {MAX_EXACT_STATES:,} "
                 f"states and {MAX_EXACT_CELLS:,} cells); use solver=minimax_dqn")
 
+    def reply_entries(self) -> int:
+        """The transition entries of the larger of the two best-response MDPs (``S k R``)."""
+        return self.n_states * max(self.n_controller, self.n_attacker) * len(self.arrival_sets)
+
+    def check_reply_size(self) -> None:
+        """Refuse, with one line and its size, a game whose exact best responses (NashConv) would
+        not fit in memory (:data:`MAX_REPLY_ENTRIES`)."""
+        entries = self.reply_entries()
+        if entries > MAX_REPLY_ENTRIES:
+            what = "sorted states" if hasattr(self, "n_product_states") else "states"  # the quotient's
+            raise ConfigError(
+                f"game=network with N = {self.N}, K = {self.K}, max_tx = {self.max_tx}, max_jam = {self.max_jam}: "
+                f"an exact best response on its {self.n_states:,} {what} holds {entries:,} transition entries "
+                f"(about {25 * entries / 1e9:.0f} GB; at most {MAX_REPLY_ENTRIES:,}), so NashConv cannot be "
+                "judged exactly; lower game.max_tx, game.max_jam, game.N or K, or use solver=adp (bounds)")
+
     def link_groups(self) -> tuple[tuple[int, ...], ...]:
         """The links in groups of identical links (same ``lam``, ``lam_a``, ``c_s``, ``c_a`` and
         state-cost table), each in link order, the groups ordered by their first link."""
@@ -284,7 +306,9 @@ class NetworkGame(PairAnalysis):
                               arrival=np.einsum("si,sj,ijk->sk", x, y, self.link_success), stage_cost=r)
 
     def reply_mdp(self, policy: np.ndarray, player: str) -> tuple[np.ndarray, sp.csr_array]:
-        """The MDP ``player`` faces when the other plays ``policy``: ``cost [S, k]``, ``T [S k, S]``."""
+        """The MDP ``player`` faces when the other plays ``policy``: ``cost [S, k]``, ``T [S k, S]``
+        (refused with its size past :data:`MAX_REPLY_ENTRIES`)."""
+        self.check_reply_size()
         sc = self.state_cost[self.next_states]  # [S, R]
         if player == "controller":
             probs = np.einsum("sj,ijr->sir", policy, self.outcome_probs)

@@ -224,6 +224,22 @@ def test_cli_refuses_symmetry_on_with_differing_links_in_one_line(tmp_path):
     assert len(lines) == 1 and "link 2 differs from link 0 in game.lam" in lines[0] and "Traceback" not in proc.stderr
 
 
+def test_best_responses_too_large_to_judge_are_refused_before_any_work(tmp_path):
+    # K = 8, N = 10, max_tx = 4: 24,310 sorted states, 163 controller actions and 163 arrival
+    # sets, so a best response's MDP holds 24,310 x 163 x 163 = 645,892,390 entries (> 4e8)
+    from dosrl.network import MAX_REPLY_ENTRIES
+
+    q = quotient(network("game.plants=[null,null,null,null,null,null,null,null]", "game.N=10", "game.max_tx=4"))
+    assert q.reply_entries() == 24_310 * 163 * 163 > MAX_REPLY_ENTRIES
+    with pytest.raises(ConfigError, match="645,892,390 transition entries"):
+        q.best_response(np.full((q.n_states, q.n_attacker), 1.0 / q.n_attacker), "controller")
+    proc = run(["game.plants=[null,null,null,null,null,null,null,null]", "game.N=10", "game.max_tx=4"], tmp_path / "r")
+    assert proc.returncode == 2
+    assert not list((tmp_path / "r").glob("*.pt")) and not (tmp_path / "r" / "summary.json").exists()
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "645,892,390 transition entries" in lines[0] and "Traceback" not in proc.stderr
+
+
 def test_cli_on_three_identical_links_writes_the_same_outputs_as_the_product_space(tmp_path):
     args = ["game.plants=[null,null,null]", "game.N=8"]
     auto, off = run(args, tmp_path / "auto"), run([*args, "game.symmetry=off"], tmp_path / "off")

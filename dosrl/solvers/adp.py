@@ -50,7 +50,7 @@ from scipy.optimize import linprog
 from .. import checks, matrix_game
 from ..errors import ConfigError
 from ..game import SchedulingGame
-from ..network import NetworkGame
+from ..network import MAX_REPLY_ENTRIES, NetworkGame
 from ..network_quotient import MAX_QUOTIENT_STATES, QuotientNetworkGame, quotient
 from .exact import quotient_stage, solve_stationary
 
@@ -831,7 +831,9 @@ def _exact_target(game: NetworkGame):
     m, n = (sum(math.comb(game.K, i) for i in range(c + 1)) for c in (game.max_tx, game.max_jam))
     if S > MAX_QUOTIENT_STATES or S * (m + n) > MAX_EXACT_ROWS or S * m * n > 20 * MAX_EXACT_ROWS:
         return None
-    return quotient(game)
+    target = quotient(game)
+    # the exact NashConv's best responses must fit too (else the bounds, as past the sizes above)
+    return target if target.reply_entries() <= MAX_REPLY_ENTRIES else None
 
 
 def _step(links: _Links, tau: np.ndarray, xbar, ybar, xd, yd, members_c, members_a, rng) -> np.ndarray:
