@@ -42,6 +42,10 @@ class Kind:
     def check_evaluation(self, data: dict | None, mode: str) -> None:
         """Refuse, with one line, what ``python -m dosrl.evaluate`` cannot score in this kind of game."""
 
+    def check_judgeable(self, game: Game) -> None:
+        """Refuse, with one line and before any work, a game whose summary could not judge its pair
+        exactly (both best responses) in memory."""
+
     def monte_carlo(self, game: Game, x: np.ndarray, y: np.ndarray, ev_cfg: dict, device: str) -> dict:
         """The Monte Carlo estimate with its exact predictions: the game's share of ``eval.json``."""
         from ..montecarlo import monte_carlo  # one dispatcher for every game
@@ -79,6 +83,9 @@ class NetworkKind(Kind):
 
     def format_eval(self, r: dict) -> str:
         return format_network_eval(r)
+
+    def check_judgeable(self, game) -> None:
+        game.check_reply_size()  # the best responses' MDPs (docs/networks.md)
 
     def check_evaluation(self, data, mode) -> None:
         if data is None:

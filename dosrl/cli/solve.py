@@ -16,7 +16,6 @@ from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game_protocol import Game
-from ..network import NetworkGame
 from ..network_quotient import quotient
 from ..solvers.exact import Solution, solve, solve_finite
 from .hydra_config import (
@@ -65,9 +64,8 @@ def solve_command(cfg: DictConfig) -> dict:
         return run_adp(cfg, game)
     if solver == "exact":  # game.symmetry: identical links solved on sorted holding times
         game = quotient(game)
-    if isinstance(game, NetworkGame):  # the summary judges the pair exactly: refused before any work
-        game.check_reply_size()
     kind = kind_of(game)
+    kind.check_judgeable(game)  # the summary judges the pair exactly: refused before any work
     out = run_dir()
     fingerprint = config_hash(cfg)
     if cfg.get("skip_existing") and finished(out, fingerprint):
