@@ -177,6 +177,20 @@ def test_adp_against_exact(game_of):
     assert up["controller_lower"] <= nc.controller_best_response + 1e-9 * exact.value
 
 
+@pytest.mark.parametrize("eta", [0.9, 0.99999999])
+def test_adp_on_the_discounted_objective_estimates_the_normalised_value(eta):
+    # fitting T h itself needs ~1 / (1 - eta) iterations to reach V: the estimate was 8e-7 against
+    # the exact 8.08 at eta = 1 - 1e-8 (and 4.59 against 7.16 at 0.9); the relative iteration's
+    # level is (1 - eta) V(0) itself
+    game = dosrl.make_network_game([PLANT] * 2, N=8, lam=0.9, lam_a=0.5, c_s=3.0, c_a=2.0, max_tx=1,
+                                   objective="discounted", eta=eta)
+    exact = dosrl.solve(game)
+    res = adp.solve_adp(game, adp.ADPSettings(iterations=25, samples=2000))
+    nc = res.exact_game.nash_conv(res.x, res.y)
+    assert res.value_estimate == pytest.approx(exact.value, rel=0.01)
+    assert 0 <= nc.nash_conv <= 0.01 * exact.value
+
+
 def test_exact_rows_are_equilibria_of_the_lazy_policy_s_stage_games():
     # the vectorised rows on the product space and on the quotient solve the same stage games as
     # the lazy policy: each row pair is unexploitable in the stage matrix built independently

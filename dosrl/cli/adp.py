@@ -126,7 +126,9 @@ def _lower_bound(game, res, settings) -> dict:
                        f"whichever estimate is the larger (smaller), each by Monte Carlo ({T:,} "
                        f"steps, {batch} environments after {burn} steps of burn-in, common random numbers; the "
                        "standard error of the paired differences), a lower bound up to its standard error; "
-                       "no upper bound is certified beyond the product space or quotient")}
+                       "no upper bound is certified beyond the product space or quotient"
+                       + ("; the simulations measure average costs, which a discounted objective's normalised "
+                          "value approaches only as eta -> 1" if game.objective == "discounted" else ""))}
 
 
 def _lower_bound_line(lower: dict) -> str:

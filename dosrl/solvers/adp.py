@@ -22,8 +22,8 @@ and never the enumerated ``2^K`` action lists or arrival sets, except where a sm
   exactly by systematic sampling (:func:`systematic_distribution`). Pairwise ``h``: the matrix
   game over the game's subset lists (:func:`enumerated_stage`), refused with its size where
   those lists are too long.
-* **Average cost** by relative value iteration (the target at the all-zero state subtracted, its
-  level the gain estimate); discounted directly.
+* **Relative value iteration** for both objectives (the target at the all-zero state
+  subtracted): its level is the gain (average cost) or ``(1 - eta) V(0)`` (discounted).
 * **States** from the current pair's occupation (persistent chains simulated a few steps per
   iteration, the stage games they visit solved on the way) plus a uniform exploration share.
 * **Warm start** from the price decomposition (:func:`price_decomposition`, nested bisections).
@@ -895,18 +895,19 @@ def _rvi(links, h, solve_at, settings: ADPSettings, rng, average: bool, iteratio
         before = h(tau)
         # the pair's gain: under its stationary law E[T h - h] is exactly the gain whatever h is, so
         # the occupation samples' mean of T h - h estimates it (the uniform share left out)
-        occ = (target[:n_occ] - before[:n_occ]).mean() if average else (1.0 - links.eta) * ref
-        if average:
-            target = target - ref
+        # discounted: the same relative iteration. Its fixed point h = T h - (T h)(0) has
+        # (T h)(0) = (1 - eta) V(0), the normalised value, with no 1 / (1 - eta)-sized numbers (fitting
+        # T h itself needs ~1 / (1 - eta) iterations to reach V: 1e8 at the default eta)
+        occ = (target[:n_occ] - before[:n_occ]).mean() if average else ref
+        target = target - ref
         new = h.fit(tau, target, w / w.sum(), settings.ridge)
         h.theta = (1.0 - settings.step_size) * h.theta + settings.step_size * new
         # the iterates are noisy (each fit sees a fresh sample): the second half's are averaged
         if it > iterations // 2:
             n_avg += 1
             mean_theta += (h.theta - mean_theta) / n_avg
-        # the level of the targets: the gain (average cost; h(0) is pinned near 0 by the fit), or
-        # the normalised discounted value of the all-zero state
-        gain = ref if average else (1.0 - links.eta) * ref
+        # the level of the targets (h(0) is pinned near 0 by the fit): the gain, or (1 - eta) V(0)
+        gain = ref
         resid = float(np.sqrt(np.sum(w / w.sum() * (target - before) ** 2)))
         history.append({"iteration": it, "gain": gain, "occupation_gain": float(occ), "bellman_residual": resid,
                         "s": time.perf_counter() - t0})
