@@ -10,7 +10,8 @@ Conventions (see ``docs/model.md``):
   ``f^tau(Pbar)``.
 * ``M = A'SA + W - S`` and the separated game's state cost is ``tr(M f^tau(Pbar))`` (eq. obja).
 
-The Riccati equations are solved by python-control (``dlqr``, ``dare``); nothing here iterates a
+The Riccati equations are solved by SciPy's ``solve_discrete_are`` (python-control's ``dlqr`` and
+``dare`` without slycot, called directly: :func:`_dare`); nothing here iterates a
 Riccati map to convergence by hand.
 """
 
@@ -18,8 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import control
 import numpy as np
+import scipy.linalg
 
 from .errors import ConfigError
 
@@ -143,6 +144,14 @@ class LinearSystem:
                 + (", transient filter from P0" if self.P0 is not None else "") + ")")
 
 
+def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The stabilising solution of ``X = A'XA - A'XB (B'XB + R)^-1 B'XA + Q``: SciPy's
+    ``solve_discrete_are``, which is what python-control's ``dlqr`` and ``dare`` call without
+    slycot (tests/test_system.py checks the two agree). Called directly because importing
+    python-control loads matplotlib.pyplot and scipy.signal, 2 s of every command's start."""
+    return scipy.linalg.solve_discrete_are(A, B, Q, R)
+
+
 def make_system(
     A,
     B,
@@ -195,9 +204,10 @@ def make_system(
             raise ConfigError(f"{prefix}P0 must be symmetric positive semidefinite")
 
     # Control DARE (eq. after (20)): F = (B'SB + U)^-1 B'SA.
-    F, S, _ = control.dlqr(A, B, W, U)
+    S = _dare(A, B, W, U)
+    F = scipy.linalg.solve(B.T @ S @ B + U, B.T @ S @ A)
     # Filter DARE on the dual system gives the *prior* covariance P; the posterior follows.
-    P, _, _ = control.dare(A.T, C.T, Q, R)
+    P = _dare(A.T, C.T, Q, R)
     P = 0.5 * (P + P.T)
     innov = C @ P @ C.T + R
     K = P @ C.T @ np.linalg.inv(innov)

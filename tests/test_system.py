@@ -83,3 +83,24 @@ def test_stable_uncontrollable_mode_is_fine():
 def test_overflow_names_tau(paper_system):
     with pytest.raises(ConfigError, match=r"tau = 19\d\d"):
         cost_table(paper_system, 2500)
+
+
+def test_the_riccati_solutions_are_python_control_s():
+    # dosrl.system calls SciPy's solve_discrete_are directly (importing python-control costs 2 s
+    # of every command's start); python-control's dlqr and dare, without slycot, do the same
+    control = pytest.importorskip("control")
+    rng = np.random.default_rng(5)
+    cases = [PAPER] + [dict(A=rng.normal(size=(n, n)) * 0.9, B=rng.normal(size=(n, 1)), C=rng.normal(size=(1, n)),
+                            Q=np.eye(n), R=[[1.0]], W=np.eye(n), U=[[0.5]]) for n in (1, 2, 3) for _ in range(3)]
+    for case in cases:
+        try:
+            sys_ = make_system(**{k: case[k] for k in ("A", "B", "C", "Q", "R", "W", "U")})
+        except ConfigError:  # an undetectable or unstabilisable draw
+            continue
+        A, B, C, Q, R, W, U = (np.atleast_2d(np.asarray(case[k], dtype=float)) for k in "ABCQRWU")
+        F, S, _ = control.dlqr(A, B, W, U)
+        P, _, _ = control.dare(A.T, C.T, Q, R)
+        np.testing.assert_allclose(sys_.S, S, rtol=1e-14, atol=0)
+        np.testing.assert_allclose(sys_.F, F, rtol=1e-13, atol=1e-15)
+        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        np.testing.assert_allclose(sys_.Pbar, P - K @ C @ P, rtol=1e-12, atol=1e-14)
