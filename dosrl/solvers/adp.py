@@ -786,6 +786,15 @@ def _subset_lists(game: NetworkGame, enumerate_: bool, ranked: bool = False):
     return game.transmits(), game.jams()
 
 
+def _ranks(game: NetworkGame, settings: ADPSettings, pairwise: bool) -> bool:
+    """Whether the tables are ranked: ``value_class = ranks``, or ``auto`` with pair tables, a
+    group of two links or more and stage games that enumerate (docs/adp.md "Value class")."""
+    if settings.value_class != "auto":
+        return settings.value_class == "ranks"
+    m, n = _stage_cells(game)
+    return pairwise and bool(np.bincount(_groups_index(game)).max() >= 2) and m * n <= MAX_STAGE_CELLS
+
+
 def resolve_pairwise(game: NetworkGame, settings: ADPSettings) -> ADPSettings:
     """``pairwise = auto``: pair tables where the stage games over the subset lists can be
     enumerated (at most :data:`MAX_STAGE_CELLS` cells) and the tables fit
@@ -794,29 +803,17 @@ def resolve_pairwise(game: NetworkGame, settings: ADPSettings) -> ADPSettings:
     if settings.pairwise != "auto":
         return settings
     m, n = _stage_cells(game)
-    gid = _groups_index(game)
-    enumerable = m * n <= MAX_STAGE_CELLS
-    # the slots the tables would have: every link where they are ranked (value_class ranks, or
-    # auto with a group of two links and enumerable stage games), else one per group
-    ranked = settings.value_class == "ranks" or (settings.value_class == "auto" and enumerable
-                                                 and bool(np.bincount(gid).max() >= 2))
-    slots = game.K if ranked else int(gid.max()) + 1
-    fits = enumerable and slots * game.N + (slots * (slots + 1) // 2) * game.N ** 2 <= MAX_PARAMETERS
+    # the slots the tables would have with pairs: every link where they are ranked, else one per group
+    slots = game.K if _ranks(game, settings, True) else int(_groups_index(game).max()) + 1
+    fits = m * n <= MAX_STAGE_CELLS and slots * game.N + (slots * (slots + 1) // 2) * game.N ** 2 <= MAX_PARAMETERS
     return replace(settings, pairwise=bool(fits and game.K >= 2))
 
 
 def value_tables_for(game: NetworkGame, settings: ADPSettings) -> ValueTables:
-    """Empty tables of the settings' class on ``game``. ``value_class = auto`` takes the ranked
-    class where some group has two links or more and the stage games can be enumerated (pairwise
-    settings and at most :data:`MAX_STAGE_CELLS` cells), the per-link class otherwise (docs/adp.md
-    "Value class")."""
+    """Empty tables of the settings' class on ``game`` (:func:`resolve_pairwise`, :func:`_ranks`)."""
     settings = resolve_pairwise(game, settings)
-    gid = _groups_index(game)
-    ranked = settings.value_class == "ranks"
-    if settings.value_class == "auto":
-        m, n = _stage_cells(game)
-        ranked = settings.pairwise and bool(np.bincount(gid).max() >= 2) and m * n <= MAX_STAGE_CELLS
-    return ValueTables(game.K, game.N, gid, settings.pairwise and game.K >= 2, ranked=ranked)
+    return ValueTables(game.K, game.N, _groups_index(game), settings.pairwise and game.K >= 2,
+                       ranked=_ranks(game, settings, settings.pairwise))
 
 
 def _exact_target(game: NetworkGame):
