@@ -92,6 +92,7 @@ class NetworkGame(PairAnalysis):
     :class:`~dosrl.game_protocol.Game` over the row-major holding-time vectors, analysed in its
     factored form (sparse solves, ``O(S R)`` per player's MDP)."""
 
+    _states_name = "states"  # what n_states counts, for messages (the quotient: sorted states)
     K: int
     N: int
     lam: np.ndarray
@@ -257,12 +258,11 @@ class NetworkGame(PairAnalysis):
         not fit in memory (:data:`MAX_REPLY_ENTRIES`)."""
         entries = self.reply_entries()
         if entries > MAX_REPLY_ENTRIES:
-            what = "sorted states" if hasattr(self, "n_product_states") else "states"  # the quotient's
             raise ConfigError(
                 f"game=network with N = {self.N}, K = {self.K}, max_tx = {self.max_tx}, max_jam = {self.max_jam}: "
-                f"an exact best response on its {self.n_states:,} {what} holds {entries:,} transition entries "
-                f"(about {25 * entries / 1e9:.0f} GB; at most {MAX_REPLY_ENTRIES:,}), so NashConv cannot be "
-                "judged exactly; lower game.max_tx, game.max_jam, game.N or K, or use solver=adp (bounds)")
+                f"an exact best response on its {self.n_states:,} {self._states_name} holds {entries:,} "
+                f"transition entries (about {25 * entries / 1e9:.0f} GB; at most {MAX_REPLY_ENTRIES:,}), so NashConv "
+                "cannot be judged exactly; lower game.max_tx, game.max_jam, game.N or K, or use solver=adp (bounds)")
 
     def link_groups(self) -> tuple[tuple[int, ...], ...]:
         """The links in groups of identical links (same ``lam``, ``lam_a``, ``c_s``, ``c_a`` and

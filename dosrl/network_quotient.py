@@ -84,6 +84,7 @@ class QuotientNetworkGame(NetworkGame):
     them. ``n_product_states`` is the product space's size; :meth:`expand` writes a quotient
     policy over the product states."""
 
+    _states_name = "sorted states"
     groups: tuple[tuple[int, ...], ...] = ()
 
     # -- the representatives ---------------------------------------------------------------

@@ -391,7 +391,8 @@ def marginal_minimax(a: np.ndarray, b: np.ndarray, D: np.ndarray, cap_min: int, 
     # 0, the bracket's ends and its probes: a minimum on a flat stretch or at an end is kept
     mus = np.maximum(np.exp(np.stack([lo, c, d, hi], 1)) - shift[:, None], 0.0)
     mus = np.concatenate([np.zeros((B, 1)), mus, top_mu[:, None]], 1)
-    at = np.stack([W(mus[:, j])[0] for j in range(mus.shape[1])], 1)
+    # the probes' values are the search's own fc, fd (the same mu): only the ends are evaluated
+    at = np.stack([W(mus[:, 0])[0], W(mus[:, 1])[0], fc, fd, W(mus[:, 4])[0], W(mus[:, 5])[0]], 1)
     best = mus[np.arange(B), np.argmin(at, 1)]
     val, fill = W(best)
     x = np.zeros((B, K))
