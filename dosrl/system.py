@@ -13,6 +13,11 @@ Conventions (see ``docs/model.md``):
 The Riccati equations are solved by SciPy's ``solve_discrete_are`` (python-control's ``dlqr`` and
 ``dare`` without slycot, called directly: :func:`_dare`); nothing here iterates a
 Riccati map to convergence by hand.
+
+python-control is imported lazily, only where its objects come in or go out
+(:func:`make_system` given a ``StateSpace``, :meth:`LinearSystem.to_statespace`,
+:meth:`LinearSystem.closed_loop`): its import loads matplotlib.pyplot and scipy.signal, about 2 s
+that ``import dosrl`` and the exact solver's start do not pay (docs/development.md).
 """
 
 from __future__ import annotations
@@ -138,10 +143,100 @@ class LinearSystem:
     def f(self, X: np.ndarray) -> np.ndarray:
         return lyapunov_map(self.A, self.Q, X)
 
+    def to_statespace(self):
+        """The open-loop plant as a discrete-time python-control system.
+
+        ``x[k+1] = A x[k] + B u[k]``, ``y[k] = C x[k]`` (the noises ``w``, ``v`` are not
+        inputs here; :meth:`closed_loop` has them).
+
+        Returns
+        -------
+        sys : control.StateSpace
+            ``ss(A, B, C, 0, dt=1)``: states ``x[i]``, inputs ``u[i]``, outputs ``y[i]``. Time
+            is counted in sampling steps (``dt = 1``), whatever ``dt`` the system was built from.
+
+        See Also
+        --------
+        closed_loop, make_system
+
+        Examples
+        --------
+        >>> plant = make_system([[1.1]], [[1.0]], [[1.0]], [[1.0]], [[0.5]], [[1.0]], [[0.1]])
+        >>> plant.to_statespace().dt
+        1
+        """
+        import control  # lazily: its import costs ~2 s (module docstring)
+
+        n, m, p = self.n_x, self.B.shape[1], self.C.shape[0]
+        return control.ss(self.A, self.B, self.C, np.zeros((p, m)), dt=1,
+                          states=_names("x", n), inputs=_names("u", m), outputs=_names("y", p))
+
+    def closed_loop(self):
+        """The LQG closed loop under perfect transmission, as a python-control system.
+
+        Every step the controller receives the sensor's posterior Kalman estimate
+        ``xhat[k] = E[x[k] | y[0..k]]`` and applies ``u[k] = -F xhat[k]`` (``= L xhat[k]``,
+        ``L = -F``). With the estimation error ``e[k] = x[k] - xhat[k]`` and the steady-state
+        posterior gain ``K`` (``kalman_gain``)::
+
+            x[k+1] = (A - B F) x[k] + B F e[k]   + w[k]
+            e[k+1] = (I - K C) A e[k]  + (I - K C) w[k] - K v[k+1]
+            u[k]   = -F x[k] + F e[k]
+
+        so the poles are those of the regulator, ``eig(A - B F)``, and of the estimator's
+        error dynamics, ``eig((I - K C) A)`` (separation). In steady state ``cov(e) = Pbar``, and
+        the average of ``x'Wx + u'Uu`` is ``tr(S Q) + tr(M Pbar)``: the separated game's cost
+        ``tr(M f^tau(Pbar))`` at ``tau = 0``, with every packet arriving.
+
+        Returns
+        -------
+        sys : control.StateSpace
+            Discrete time, ``dt = 1`` (one sampling step), with ``2 n`` states, ``n + p`` inputs
+            and ``n + m`` outputs (``n, m, p`` the sizes of ``x, u, y``):
+
+            * states ``[x[k]; e[k]]``, named ``x[i]`` and ``e[i]``;
+            * inputs ``[w[k]; v[k+1]]``, the process noise (covariance ``Q``) and the
+              *next* step's measurement noise (covariance ``R``), named ``w[i]`` and ``v[i]``:
+              the filter's update to ``xhat[k+1]`` reads ``y[k+1] = C x[k+1] + v[k+1]``. Both
+              are white and independent, so driving the loop with samples of ``N(0, Q)`` and
+              ``N(0, R)`` gives the loop's law;
+            * outputs ``[x[k]; u[k]]``, named ``x[i]`` and ``u[i]``, so the stage cost is the
+              output's quadratic form in ``diag(W, U)``; ``D = 0``.
+
+        See Also
+        --------
+        to_statespace, make_system
+
+        Examples
+        --------
+        >>> plant = make_system([[1.1]], [[1.0]], [[1.0]], [[1.0]], [[0.5]], [[1.0]], [[0.1]])
+        >>> loop = plant.closed_loop()
+        >>> loop.nstates, loop.ninputs, loop.noutputs
+        (2, 2, 2)
+        >>> bool(max(abs(loop.poles())) < 1)
+        True
+        """
+        import control  # lazily: its import costs ~2 s (module docstring)
+
+        A, B, C, F, K = self.A, self.B, self.C, self.F, self.kalman_gain
+        n, m, p = self.n_x, B.shape[1], C.shape[0]
+        I, Z = np.eye(n), np.zeros((n, n))
+        IKC = I - K @ C
+        A_cl = np.block([[A - B @ F, B @ F], [Z, IKC @ A]])
+        B_cl = np.block([[I, np.zeros((n, p))], [IKC, -K]])
+        C_cl = np.block([[I, Z], [-F, F]])
+        return control.ss(A_cl, B_cl, C_cl, np.zeros((n + m, n + p)), dt=1,
+                          states=_names("x", n) + _names("e", n), inputs=_names("w", n) + _names("v", p),
+                          outputs=_names("x", n) + _names("u", m))
+
     def __repr__(self) -> str:
         return (f"LinearSystem(n_x = {self.n_x}, n_u = {self.B.shape[1]}, n_y = {self.C.shape[0]}, "
                 f"rho(A) = {self.rho:.4g}, tr(SQ) = {self.lqg_constant:.4g}"
                 + (", transient filter from P0" if self.P0 is not None else "") + ")")
+
+
+def _names(symbol: str, size: int) -> list[str]:
+    return [f"{symbol}[{i}]" for i in range(size)]
 
 
 def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -152,25 +247,126 @@ def _dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndar
     return scipy.linalg.solve_discrete_are(A, B, Q, R)
 
 
+def _is_control_object(obj) -> bool:
+    """Whether ``obj`` is one of python-control's, told by its class's module: no import of
+    python-control (2 s) for the plain-array calls."""
+    module = type(obj).__module__ or ""
+    return module == "control" or module.startswith("control.")
+
+
+def _from_statespace(plant, B, C, prefix: str):
+    """``(A, B, C)`` of a discrete-time ``control.StateSpace``, refused where it does not fit the
+    paper's model ``x+ = A x + B u + w``, ``y = C x + v``."""
+    import control  # already loaded: plant is one of its objects
+
+    if not isinstance(plant, control.StateSpace):
+        raise ConfigError(
+            f"{prefix}A must be a matrix or a discrete-time control.StateSpace, got a {type(plant).__name__}; "
+            f"convert it with control.ss (Q and W are then in the coordinates of that realisation)"
+        )
+    for name, value in (("B", B), ("C", C)):
+        if value is not None:
+            raise ConfigError(
+                f"{prefix}{name} is given twice: in the StateSpace and as the keyword {name} = {value!r}; "
+                f"allowed with a StateSpace: {name} = None"
+            )
+    dt = plant.dt
+    if dt is None or not dt > 0:  # dt = True (discrete, period unspecified) is > 0
+        kind = "continuous time" if dt is not None else "an unspecified time base"
+        raise ConfigError(
+            f"{prefix}dt must be discrete time (dt = True or a sampling period > 0), got dt = {dt!r} ({kind}); "
+            f"discretise the plant first, e.g. with control.c2d"
+        )
+    D = np.asarray(plant.D, dtype=np.float64)
+    if np.any(D != 0):
+        raise ConfigError(
+            f"{prefix}D must be zero: the model's measurement y = C x + v has no feedthrough from u; got D = "
+            f"{np.array2string(D, threshold=20)} (largest |D_ij| = {np.abs(D).max():.3g})"
+        )
+    return plant.A, plant.B, plant.C
+
+
 def make_system(
     A,
-    B,
-    C,
-    Q,
-    R,
-    W,
-    U,
+    B=None,
+    C=None,
+    Q=None,
+    R=None,
+    W=None,
+    U=None,
     P0=None,
     *,
     prefix: str = "system.",
 ) -> LinearSystem:
-    """Validate a plant and compute ``S``, ``F``, ``Pbar``, ``M``.
+    """Validate a plant and compute its LQR and steady-state Kalman quantities.
 
-    Raises ``ValueError`` naming the offending field (``system.A`` ...) for shapes that do not
-    fit, weights or noise covariances that are not symmetric positive definite, ``(A, B)`` not
-    stabilisable or ``(A, C)`` not detectable.
+    The model (docs/model.md): ``x[k+1] = A x[k] + B u[k] + w[k]``, ``y[k] = C x[k] + v[k]``,
+    ``w ~ N(0, Q)``, ``v ~ N(0, R)``, stage cost ``x'Wx + u'Uu``. The plant comes as the matrices
+    ``A, B, C`` or as a discrete-time python-control ``StateSpace`` in place of ``A``.
+
+    Parameters
+    ----------
+    A : 2D array_like or control.StateSpace
+        Dynamics matrix (n x n); or the plant ``ss(A, B, C, 0, dt)``, discrete time (``dt = True``
+        or a sampling period > 0; its value is not used, as the game counts sampling steps),
+        with ``D = 0`` and ``B``, ``C`` left out here.
+    B : 2D array_like
+        Input matrix (n x m); ``(A, B)`` stabilisable.
+    C : 2D array_like
+        Output matrix (p x n); ``(A, C)`` detectable.
+    Q, R : 2D array_like
+        Covariances of the process noise ``w`` (n x n) and measurement noise ``v`` (p x p),
+        symmetric positive definite.
+    W, U : 2D array_like
+        State (n x n) and input (m x m) weights of the stage cost, symmetric positive definite.
+    P0 : 2D array_like, optional
+        Initial posterior covariance of the sensor's filter (n x n, symmetric positive
+        semidefinite), for the finite-horizon game; None for the steady state only.
+    prefix : str, optional
+        What error messages put before a field's name (``"system."``, ``"game.plants[1]."``).
+
+    Returns
+    -------
+    system : LinearSystem
+        The matrices with ``S`` (control DARE), ``F = (B'SB + U)^-1 B'SA`` (``u = -F xhat``),
+        ``P_prior`` (filter DARE), the posterior ``Pbar`` and its gain ``kalman_gain``, and
+        ``M = A'SA + W - S``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field (``system.A``, ...): a matrix missing, not a matrix of finite numbers
+        or of a size that does not fit; a weight or covariance not symmetric positive definite;
+        ``(A, B)`` not stabilisable or ``(A, C)`` not detectable; for a ``StateSpace``,
+        continuous time or an unspecified time base (``dt = 0`` or None), a nonzero ``D``, or
+        ``B`` or ``C`` passed as keywords too.
+
+    See Also
+    --------
+    LinearSystem.to_statespace, LinearSystem.closed_loop
+
+    Examples
+    --------
+    >>> plant = make_system(A=[[1.1]], B=[[1.0]], C=[[1.0]], Q=[[1.0]], R=[[0.5]], W=[[1.0]], U=[[0.1]])
+
+    The same plant from python-control:
+
+    >>> import control
+    >>> same = make_system(control.ss([[1.1]], [[1.0]], [[1.0]], 0, dt=1),
+    ...                    Q=[[1.0]], R=[[0.5]], W=[[1.0]], U=[[0.1]])
+    >>> bool((same.S == plant.S).all())
+    True
     """
-    mats = {name: _as_matrix(name, val, prefix) for name, val in zip(_MATRICES, (A, B, C, Q, R, W, U))}
+    if _is_control_object(A):
+        A, B, C = _from_statespace(A, B, C, prefix)
+    values = (A, B, C, Q, R, W, U)
+    missing = [name for name, val in zip(_MATRICES, values) if val is None]
+    if missing:
+        raise ConfigError(
+            f"{prefix}{missing[0]} is missing: a system needs A, B, C, Q, R, W, U "
+            f"(B and C come with a StateSpace in place of A; Q, R, W, U are keywords)"
+        )
+    mats = {name: _as_matrix(name, val, prefix) for name, val in zip(_MATRICES, values)}
     A, B, C, Q, R, W, U = (mats[k] for k in _MATRICES)
     n = A.shape[0]
     if A.shape != (n, n):

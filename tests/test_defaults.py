@@ -18,6 +18,9 @@ GAME_SKIP = {make_game: ("system", "warn"), make_network_game: ("warn",)}
 SYSTEM_SKIP = ("prefix",)
 # the parameters a section must set: no builder default stands for them
 REQUIRED = {make_game: {"N"}, make_network_game: {"plants", "N"}, make_system: {"A", "B", "C", "Q", "R", "W", "U"}}
+# required parameters whose signature default is None, refused as missing (the test below): B and C
+# so that a control.StateSpace can stand in for A, and Q..U after them (a keyword then)
+NONE_IS_MISSING = {make_system: {"B", "C", "Q", "R", "W", "U"}}
 GAME_GROUPS = sorted(p.stem for p in (conf_dir() / "game").glob("*.yaml"))
 SYSTEM_GROUPS = sorted(p.stem for p in (conf_dir() / "system").glob("*.yaml"))
 NOT_ARGUMENTS = {"name"}  # a label, no parameter of the model
@@ -37,7 +40,8 @@ def own_file(group, name):
 
 def assert_defaults_match(builder, skip, section, where):
     params = parameters(builder, skip)
-    required = {k for k, p in params.items() if p.default is inspect.Parameter.empty}
+    required = {k for k, p in params.items() if p.default is inspect.Parameter.empty
+                or (p.default is None and k in NONE_IS_MISSING.get(builder, ()))}
     assert required == REQUIRED[builder], f"{builder.__name__}: parameters without a default"
     for key, param in params.items():
         assert key in section, f"{where} has no key {key} ({builder.__name__}'s parameter)"

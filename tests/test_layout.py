@@ -79,14 +79,18 @@ sys.meta_path.insert(0, Block())
 
 @pytest.mark.slow
 def test_library_imports_and_runs_without_hydra_or_tensorboard():
+    # nor python-control, until one of its objects comes in or goes out: its import alone takes ~2 s
+    # (matplotlib.pyplot, scipy.signal), which neither `import dosrl` nor an exact solve pays
     code = BLOCKER + f"""
 import importlib
 for name in {library_modules()!r}:
     importlib.import_module(name)
 import dosrl
+assert 'control' not in sys.modules, 'import dosrl imported python-control'
 system, game = dosrl.build_model(["game.lam_a=0.5", "game.N=30"])
 sol = dosrl.solve(game)
 assert abs(dosrl.nash_conv(game, sol.controller, sol.attacker)["nash_conv"]) < 1e-8
+assert 'control' not in sys.modules, 'the exact solve imported python-control'
 env = dosrl.make_env("scheduling", ["game.N=20"], batch_size=4)
 assert env.batch_size[0] == 4
 assert 'hydra' not in sys.modules and 'tensorboard' not in sys.modules
