@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,16 @@ def test_wheel_runs_from_another_directory(tmp_path):
     subprocess.run([*pip, "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist")],
                    check=True, capture_output=True, timeout=300)
     wheel = next((tmp_path / "dist").glob("dosrl-*.whl"))
+    # the license travels with it (PEP 639: the SPDX expression and the file itself)
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
+        metadata = zf.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+        licence_files = [n for n in names if n.endswith(".dist-info/licenses/LICENSE")]
+        assert licence_files, names
+        assert "BSD 3-Clause License" in zf.read(licence_files[0]).decode()
+    assert "License-Expression: BSD-3-Clause" in metadata.splitlines(), metadata[:2000]
+    assert "License-File: LICENSE" in metadata.splitlines()
+    assert "Requires-Dist: control>=0.10" in metadata.splitlines()  # a runtime dependency, imported lazily
     site = tmp_path / "site"
     subprocess.run([*pip, "install", "--no-deps", "--no-index", "--target", str(site), str(wheel)],
                    check=True, capture_output=True, timeout=300)
