@@ -39,11 +39,8 @@ hydra:
     template: |-
       ${hydra.help.header}
 
-      == Config groups ==
-        system   the plant: paper (default), scalar, three_state, integrator
-        game     the game G^N: paper (default), lossy, multilevel, sinr, network (K plants on one channel)
-        solver   exact (default: strategy iteration), nash_q (tabular Nash-Q), minimax_dqn (neural minimax-Q),
-                 model_based (estimate the game from samples, solve the estimate exactly)
+      == Config groups (group=option; each option is a file conf/<group>/<option>.yaml) ==
+      ${dosrl_help:groups}
 
       == Main keys ==
         system.A, system.B, system.C     plant x+ = A x + B u + w, y = C x + v (lists of lists)

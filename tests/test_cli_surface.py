@@ -2,6 +2,7 @@
 written), ``--version``, the evaluation's console script, and what goes to the console and
 what to the run's ``dosrl.log``."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -202,3 +203,64 @@ def test_job_console_copies_prints_and_routes_a_library_logger(tmp_path, monkeyp
     log = (tmp_path / "dosrl.log").read_text()
     assert "storage initialised" in log and "the report\n  second line" in log
     assert "a progress bar, no newline" in log  # the last piece, though it has no newline
+
+
+def help_section(text: str, title: str) -> list[str]:
+    """The lines of ``--help``'s section ``== title ... ==`` up to the next section."""
+    lines = text.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(f"== {title}"))
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("== ")), len(lines))
+    return lines[start + 1:end]
+
+
+def option_files():
+    """Every ``conf/<group>/<option>.yaml`` but Hydra's own (``conf/hydra/``)."""
+    return sorted(p for p in (ROOT / "conf").glob("*/*.yaml") if p.parent.name != "hydra")
+
+
+def test_help_lists_every_option_of_conf_with_its_first_comment_line(tmp_path):
+    proc = run(tmp_path, "--help")
+    assert proc.returncode == 0, proc.stderr
+    section = help_section(proc.stdout, "Config groups")
+    named, defaults = {}, []
+    for ln in section:
+        m = re.match(r"^  \+?(\w+=\w+)( \(default\))?\s+(.*)$", ln)
+        if m:
+            named[m.group(1)] = m.group(3)
+            defaults += [m.group(1)] if m.group(2) else []
+    files = option_files()
+    assert len(files) >= 17  # system 4, game 5, solver 5, policy 2, experiment 1 when written
+    for path in files:
+        key = f"{path.parent.name}={path.stem}"
+        assert key in named, f"{key} missing from --help: {section}"
+        # the file's first comment line that is not a Hydra directive (# @package): its description
+        first = next(ln[1:].strip() for ln in path.read_text().splitlines() if ln.startswith("#")
+                     and not ln[1:].strip().startswith("@"))
+        assert first and first[:40] in named[key], (key, first, named[key])
+    # the defaults of conf/config.yaml are marked, and nothing else is
+    assert defaults == ["system=paper", "game=paper", "solver=exact"]
+    assert not list(tmp_path.iterdir())
+
+
+def test_every_main_key_of_help_exists_in_the_composed_config():
+    from omegaconf import OmegaConf
+
+    from dosrl.cli.hydra_config import compose
+
+    raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "config.yaml"), resolve=False)
+    template = raw["hydra"]["help"]["template"]
+    section = help_section(template, "Main keys")
+    left = [re.split(r"\s{2,}", ln.strip())[0] for ln in section if ln.strip()]
+    keys = {k.strip() for col in left for k in col.split(",")}
+    keys |= set(re.findall(r"\b(?:system|game|solver)\.\w+", "\n".join(section)))  # named in a description too
+    assert {"game.lam_a", "solver.steps", "post_eval", "game.eta"} <= keys
+    configs = {}
+    for key in sorted(keys):
+        group = key.split(".", 1)[0]
+        # a key of some option of its group: solver.steps is a learner's, not solver=exact's
+        choices = options(group) if (ROOT / "conf" / group).is_dir() else [None]
+        for option in choices:
+            if (group, option) not in configs:
+                configs[group, option] = compose([f"{group}={option}"] if option else [])
+        found = [o for o in choices if OmegaConf.select(configs[group, o], key, default="<missing>") != "<missing>"]
+        assert found, f"--help names {key}, which no option of {group} has"

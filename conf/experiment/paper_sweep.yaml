@@ -1,6 +1,6 @@
 # @package _global_
-# Section 5 of the paper: lam_a = 0.30..0.90 (13 points), each solved exactly and by Nash-Q,
-# each checkpoint scored by Monte Carlo with T = 1e6 (eval.json beside summary.json).
+# The paper's Section 5: lam_a = 0.30..0.90, exact and Nash-Q, each scored by Monte Carlo.
+# The 13 points of lam_a, each checkpoint scored with T = 1e6 (eval.json beside summary.json).
 #
 #   python -m dosrl +experiment=paper_sweep                          # local, one job per core (joblib)
 #   python -m dosrl +experiment=paper_sweep hydra/launcher=submitit_local

@@ -1,5 +1,6 @@
-# A lossy, heavily attacked channel: with system=integrator the equilibrium reaches holding
-# times in the hundreds, so the truncation N matters into the thousands.
+# A lossy, heavily attacked channel, for long holding times (pair it with system=integrator).
+# With system=integrator the equilibrium reaches holding times in the hundreds, so the truncation
+# N matters into the thousands.
 defaults:
   - paper
   - _self_

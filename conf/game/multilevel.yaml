@@ -1,4 +1,4 @@
-# Multi-level attacks and two transmission powers (footnote 1): 3 controller x 3 attacker actions.
+# Multi-level attacks, two transmission powers (footnote 1): 3 controller x 3 attacker actions.
 defaults:
   - paper
   - _self_

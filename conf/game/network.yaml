@@ -1,5 +1,5 @@
-# Networks of plants (game=network): K sensors share one channel and one jammer; the state is the
-# vector of holding times (tau_1, ..., tau_K), N^K states in row-major order. See docs/networks.md.
+# A network of K plants: K sensors share one channel and one jammer (docs/networks.md).
+# The state is the vector of holding times (tau_1, ..., tau_K), N^K states in row-major order.
 name: network
 # One entry per plant: null (a copy of the top-level system) or a dict of system keys (A, B, C,
 # Q, R, W, U) that replace the top-level system's.

@@ -1,5 +1,5 @@
-# A power game (the SINR model): the sensor picks a transmission power, the jammer a jamming
-# power, and a packet of `bits` BPSK bits arrives with probability
+# A power game (SINR model): the sensor picks a transmission power, the jammer a jamming power.
+# A packet of `bits` BPSK bits arrives with probability
 #   (1 - Qf(sqrt(2 tx_power[i] / (jam_power[j] + noise))))^bits,   Qf(x) = erfc(x / sqrt(2)) / 2,
 # (0 when tx_power[i] = 0). Each unit of power costs tx_price (sensor) or jam_price (jammer).
 defaults:

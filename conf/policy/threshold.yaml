@@ -1,4 +1,4 @@
-# Fixed thresholds (eq. thres): idle below, last action (transmit / attack) from the threshold on.
+# Fixed thresholds (eq. thres): idle below, transmit / attack from the threshold on.
 name: threshold
 controller: 3
 attacker: 5

@@ -1,5 +1,6 @@
-# Approximate dynamic programming on a network game's own model (docs/adp.md): per-link and
-# pairwise value tables, exact Bellman targets at sampled states, stage games in marginal form.
+# Approximate dynamic programming on a network game's own model, for large K (docs/adp.md).
+# Per-link and pairwise value tables, exact Bellman targets at sampled states, stage games in
+# marginal form.
 name: adp
 iterations: 40            # relative value iterations (1..100000)
 samples: 5000             # states whose targets are computed per iteration (10..1e7)

@@ -1,5 +1,6 @@
-# Minimax-Q for large games and networks. algorithm: factored (default) estimates the factored law
-# from the observed transitions and iterates a value table (over the sorted states where the environment
+# Minimax-Q for large games and networks: factored (default) or fitted (neural, TorchRL).
+# algorithm: factored estimates the factored law from the observed transitions and iterates a
+# value table (over the sorted states where the environment
 # declares identical links) on exact expected targets;
 # fitted is neural fitted minimax-Q iteration with Retrace(lambda) targets (TorchRL parts), whose
 # settings are n_envs .. level_fraction. See docs/learners/minimax_dqn.md.

@@ -1,5 +1,5 @@
-# A marginally stable scalar plant (rho(A) = 1): tr(M f^tau(Pbar)) grows only linearly in tau,
-# so long truncations (large N) stay representable; pair it with game=lossy.
+# A marginally stable scalar plant, rho(A) = 1, for long truncations (pair it with game=lossy).
+# tr(M f^tau(Pbar)) grows only linearly in tau, so long truncations (large N) stay representable.
 name: integrator
 A: [[1.0]]
 B: [[1.0]]

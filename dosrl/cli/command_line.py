@@ -19,6 +19,7 @@ from __future__ import annotations
 import difflib
 import itertools
 import sys
+import textwrap
 from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -26,8 +27,9 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from .. import __version__
 from .hydra_config import CONF_DIR
 
-__all__ = ["check_command_line", "refuse_bad_command_line", "version_line"]
+__all__ = ["check_command_line", "refuse_bad_command_line", "version_line", "help_groups", "option_description"]
 
+_HELP_WIDTH = 120  # --help's lines, as wide as its hand-written footer
 _MAX_JOBS = 64  # group combinations of a sweep checked (each one composes the config)
 # free-form slots whose keys are another config's: post_eval takes eval.* of conf/evaluate.yaml
 _SLOT_SCHEMAS = {"post_eval": ("evaluate.yaml", "eval")}
@@ -49,6 +51,61 @@ def version_line() -> str:
 
     py = ".".join(map(str, sys.version_info[:3]))
     return f"dosrl {__version__} (torch {ver('torch')}, torchrl {ver('torchrl')}, Python {py})"
+
+
+def option_description(path: Path) -> str:
+    """An option file's line in ``--help``: its first comment line (Hydra's ``# @package``
+    directive skipped); empty when the file opens with no comment."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.startswith("#"):
+            break
+        text = line.lstrip("#").strip()
+        if text and not text.startswith("@"):
+            return text
+    return ""
+
+
+def _default_choices(config_file: str) -> dict:
+    """``{group: option}`` of a config file's defaults list (``None`` for ``group: null``)."""
+    found = {}
+    for entry in OmegaConf.load(CONF_DIR / config_file).get("defaults") or []:
+        if isinstance(entry, str) or not OmegaConf.is_dict(entry):
+            continue
+        for key, value in entry.items():
+            if not str(key).startswith("override "):
+                found[str(key)] = value
+    return found
+
+
+def help_groups() -> str:
+    """The ``== Config groups ==`` lines of ``dosrl --help``, from the files in ``conf/`` (so no
+    option is left out): one line per ``conf/<group>/<option>.yaml`` with its first comment line.
+    A group outside ``conf/config.yaml``'s defaults is ``dosrl-evaluate``'s (``policy``) or
+    added with ``+group=option`` (``experiment``)."""
+    main, evaluate = _default_choices("config.yaml"), _default_choices("evaluate.yaml")
+    rows = []
+    for group in [g for g in main if g in _group_names()] + [g for g in _group_names() if g not in main]:
+        default = main.get(group)
+        for option in sorted(_options(group), key=lambda o: (o != default, o)):
+            name = f"{'' if group in main or group in evaluate else '+'}{group}={option}"
+            if option == default:
+                name += " (default)"
+            text = option_description(CONF_DIR / group / f"{option}.yaml")
+            if group not in main and group in evaluate:
+                text = f"(evaluate) {text}"
+            rows.append((name, text))
+    width = max(len(name) for name, _ in rows) + 2
+    lines = []
+    for name, text in rows:
+        lines += textwrap.wrap(text, _HELP_WIDTH, initial_indent=f"  {name:<{width}}",
+                               subsequent_indent=" " * (width + 4)) or [f"  {name}"]
+    # string.Template reads the resolved help text after OmegaConf: a '$' must be doubled
+    return "\n".join(lines).replace("$", "$$")
+
+
+def register_help_resolver() -> None:
+    """``${dosrl_help:groups}`` in conf/config.yaml's ``hydra.help.template``: :func:`help_groups`."""
+    OmegaConf.register_new_resolver("dosrl_help", lambda what: {"groups": help_groups}[what](), replace=True)
 
 
 def _options(group: str) -> list[str]:
@@ -281,6 +338,7 @@ def refuse_bad_command_line(config_name: str, prog: str = "dosrl", argv: list[st
     from hydra._internal.utils import get_args_parser
 
     argv = sys.argv[1:] if argv is None else argv
+    register_help_resolver()  # before Hydra reads the help template
     if "--version" in argv:
         print(version_line(), flush=True)
         sys.exit(0)
