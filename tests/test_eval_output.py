@@ -51,6 +51,10 @@ def test_solve_report_prints_nash_conv_as_a_percentage(solved):
     assert nc == pytest.approx(summary["nash_conv"], rel=1e-2, abs=1e-300)
     assert ref == pytest.approx(summary["value"], rel=1e-5)
     assert pct == pytest.approx(100 * summary["nash_conv"] / abs(summary["value"]), rel=1e-2, abs=1e-300)
+    # summary.json holds the percentage the console prints (an exact solve: of its own value)
+    assert summary["nash_conv_percent"] == pytest.approx(100 * summary["nash_conv"] / abs(summary["value"]),
+                                                         rel=1e-12, abs=1e-300)
+    assert summary["nash_conv_percent"] == pytest.approx(pct, rel=1e-2, abs=1e-300)
 
 
 @pytest.mark.slow
@@ -105,6 +109,9 @@ def test_eval_out_and_nash_conv_percentage(solved):
     assert nc == pytest.approx(out["nash_conv"], rel=1e-2)
     assert ref == pytest.approx(out["exact_value"], rel=1e-5)
     assert pct == pytest.approx(100 * out["nash_conv"] / abs(out["exact_value"]), rel=1e-2)
+    # eval.json holds that percentage too, beside the absolute nash_conv
+    assert out["nash_conv_percent"] == pytest.approx(100 * out["nash_conv"] / abs(out["exact_value"]), rel=1e-12)
+    assert out["nash_conv_percent"] == pytest.approx(pct, rel=1e-2) and out["nash_conv_percent"] > 0.01
     # a checkpoint with eval.out: there, and not beside the checkpoint
     proc = run_eval(tmp, "ev5", f"checkpoint={summary['checkpoint']}", "eval.T=20000", "eval.batch=1000",
                     f"eval.out={tmp}/abs.json")

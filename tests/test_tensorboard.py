@@ -62,7 +62,8 @@ def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp
     # final NashConv (absolute and relative) as the metrics
     content = acc.PluginTagToContent("hparams")
     experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
-    assert {m.name.tag for m in experiment.metric_infos} == {"exact/nash_conv", "exact/nash_conv_relative"}
+    assert {m.name.tag for m in experiment.metric_infos} == {"exact/nash_conv", "exact/nash_conv_relative",
+                                                            "exact/nash_conv_percent"}
     start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
     assert start.hparams["solver"].string_value == "nash_q"
     assert start.hparams["game.lam_a"].number_value == 0.5
@@ -98,3 +99,36 @@ def test_the_bar_moves_between_evaluations_and_eval_every_s_is_checked(tmp_path,
         with pytest.raises(ConfigError, match=r"^solver\.eval_every_s = .*\(0, inf\]$"):
             training.train(cfg, game, tmp_path / "refused", "nash_q")
     assert not (tmp_path / "refused").exists()
+
+
+@pytest.mark.slow  # a learner run (torchrl's import alone takes seconds)
+def test_the_value_gap_and_nash_conv_percent_have_scalars_and_charts(tmp_path):
+    # early Nash-Q points, far from the equilibrium: gaps well above float32's resolution
+    proc = run_dosrl(tmp_path, *QUICK, *GAME, "solver.steps=80000", "solver.eval_every=20000",
+                     "solver.progress=false", "threads=1")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    acc = EventAccumulator(str(tmp_path / "run" / "tb" / "nash_q"),
+                           size_guidance={"scalars": 0, "tensors": 0}).Reload()
+
+    def series(tag):
+        return {p.step: p.value for p in acc.Scalars(tag)}
+
+    value, reference, nc = series("exact/value"), series("exact/value_reference"), series("exact/nash_conv")
+    gap, relative = series("exact/value_gap"), series("exact/value_gap_relative")
+    percent = series("exact/nash_conv_percent")
+    assert set(gap) == set(relative) == set(percent) == set(value) and len(value) >= 4
+    for step in value:  # float32 scalars: the gap of two values near 550 keeps about 4 digits
+        assert gap[step] == pytest.approx(abs(value[step] - reference[step]), rel=1e-3, abs=1e-3)
+        assert relative[step] == pytest.approx(gap[step] / abs(reference[step]), rel=1e-5)
+        assert percent[step] == pytest.approx(100 * nc[step] / abs(reference[step]), rel=1e-5)
+    # the final point against the summary, whose values make_summary computes apart from the monitor
+    last = max(value)
+    assert gap[last] == pytest.approx(abs(summary["value"] - summary["exact_value"]), rel=1e-3, abs=1e-3)
+    assert summary["nash_conv_percent"] == pytest.approx(100 * summary["nash_conv"] / abs(summary["exact_value"]))
+    assert summary["history"][-1]["exact/nash_conv_percent"] == pytest.approx(summary["nash_conv_percent"], rel=1e-9)
+    layout = layout_pb2.Layout.FromString(acc.Tensors("custom_scalars__config__")[0].tensor_proto.string_val[0])
+    charts = [list(c.multiline.tag) for cat in layout.category for c in cat.chart]
+    assert [r"^exact/value_gap$"] in charts and [r"^exact/value_gap_relative$"] in charts
+    assert [r"^exact/nash_conv_percent$"] in charts
+    assert [r"^exact/value$", r"^exact/value_reference$"] in charts  # the existing chart stays

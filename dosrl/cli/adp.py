@@ -64,7 +64,8 @@ def run_adp(cfg: DictConfig, game) -> dict:
     else:
         lower = _lower_bound(game, res, settings)
         summary = {"solver": "adp", "objective": game.objective, "value": res.value_estimate,
-                   "nash_conv": None, "nash_conv_pct": None, "nash_conv_upper": None, **lower,
+                   "nash_conv": None, "nash_conv_pct": None, "nash_conv_percent": None, "nash_conv_upper": None,
+                   **lower,
                    "game": "network", "K": game.K, "N": game.N, "max_tx": game.max_tx, "max_jam": game.max_jam,
                    "link_groups": [list(g) for g in game.link_groups()], "solve_s": res.solve_s,
                    "seed": int(cfg.seed), "checkpoint": None, **extra}

@@ -36,7 +36,7 @@ from ..policies import random_policy, threshold_policy
 from ..solvers.nash_q import NashQSettings, QLearningAttacker
 from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
 from .kinds import kind_of
-from .report import format_eval, verdict, write_outputs
+from .report import format_eval, nash_conv_percent, verdict, write_outputs
 
 __all__ = ["evaluate_command", "mc_report", "model_of_checkpoint", "eval_out", "checkpoint_eval_path", "main"]
 
@@ -102,7 +102,8 @@ def mc_report(game, x, y, ev_cfg: dict, source: str, nash, device="cpu", attacke
     """Monte Carlo score of a pair with its exact prediction: the contents of ``eval.json``."""
     ev_cfg = plain(ev_cfg)
     out = kind_of(game).monte_carlo(game, x, y, ev_cfg, device)
-    out.update({"nash_conv": nash, "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000))})
+    out.update({"nash_conv": nash, "nash_conv_percent": nash_conv_percent(nash, out.get("exact_value")),
+                "attacker": attacker, "policy": source, "T": int(ev_cfg.get("T", 1_000_000))})
     out.update(verdict(out))
     return out
 

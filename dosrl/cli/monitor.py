@@ -41,11 +41,15 @@ class Monitor:
 
     def value_chart(self) -> None:
         """TensorBoard's Custom Scalars: ``exact/value`` and its reference line
-        ``exact/value_reference`` (the exact equilibrium's value) on one chart."""
+        ``exact/value_reference`` (the exact equilibrium's value) on one chart; the gap between
+        them, absolute and relative, on charts of their own (on the first, both lines sit at the
+        value's scale, 550.4 and 550.4, and the gap cannot be read); NashConv in percent."""
         self.writer.add_custom_scalars({"exact": {
             "value of the learned pair, and the equilibrium's": ["Multiline", [r"^exact/value$",
                                                                               r"^exact/value_reference$"]],
-            "NashConv, relative to the equilibrium's value": ["Multiline", [r"^exact/nash_conv_relative$"]],
+            "|value - equilibrium's value|": ["Multiline", [r"^exact/value_gap$"]],
+            "|value - equilibrium's value| / |equilibrium's value|": ["Multiline", [r"^exact/value_gap_relative$"]],
+            "NashConv, % of the equilibrium's value": ["Multiline", [r"^exact/nash_conv_percent$"]],
         }})
 
     def hparams(self, hparams: dict, metrics: dict) -> None:

@@ -55,6 +55,7 @@ def make_summary(cfg: DictConfig, game: Game, solver: str, controller: np.ndarra
         "seed": int(cfg.seed),
     }
     summary.update(extra or {})
+    summary["nash_conv_percent"] = nash_conv_percent(summary["nash_conv"], summary_reference(summary)[0])
     summary["_stationary"] = ps["stationary"]
     return summary
 
@@ -80,29 +81,46 @@ def time_line(summary: dict) -> str:
                else ""))
 
 
+def nash_conv_percent(nash_conv: float | None, reference: float | None) -> float | None:
+    """NashConv as a percentage of ``|reference|``, as every report shows it and ``summary.json``
+    and ``eval.json`` hold it (``nash_conv_percent``); None without NashConv or a reference."""
+    if nash_conv is None or not reference or not np.isfinite(reference):
+        return None
+    return 100.0 * nash_conv / abs(reference)
+
+
 def nash_conv_text(nash_conv: float | None, reference: float | None, of: str) -> str:
     """NashConv in absolute units and as a percentage of ``|reference|``, the exact value it is
     read against (``of`` names it): ``0.0123  (0.00159% of the exact J~ 774.6)``."""
     if nash_conv is None:
         return "-"
-    if not reference or not np.isfinite(reference):
+    pct = nash_conv_percent(nash_conv, reference)
+    if pct is None:
         return f"{nash_conv:.3g}"
-    return f"{nash_conv:.3g}  ({100 * nash_conv / abs(reference):.3g}% of {of} {reference:.6g})"
+    return f"{nash_conv:.3g}  ({pct:.3g}% of {of} {reference:.6g})"
+
+
+def summary_reference(summary: dict) -> tuple[float | None, str]:
+    """What a summary's NashConv is a percentage of, and its name: the exact equilibrium's value
+    where the run has one (a monitored learner), else the pair's own value (an exact solve's pair
+    is the equilibrium)."""
+    exact = summary.get("exact_value")
+    if exact is not None:
+        return exact, "the exact J~"
+    return summary["value"], "the exact J~" if summary["solver"] == "exact" else "this pair's J~"
 
 
 def value_lines(summary: dict, constant: str) -> list[str]:
     """The report's lines of the pair's value, the exact and learned ones, the closed-loop cost
     (``constant`` names the LQG constant: ``tr(SQ)``, a network's sum) and NashConv, as a
-    percentage of the exact value where the run has one (else of this pair's value)."""
+    percentage of :func:`summary_reference`."""
     exact = summary.get("exact_value")
     lines = [f"  value J~ (this pair)     {summary['value']:.6g}"]
     if exact is not None:
         lines.append(f"  exact value (solver)     {exact:.6g}")
     if summary.get("learned_estimate") is not None:
         lines.append(f"  learner's own estimate   {summary['learned_estimate']:.6g}")
-    # an exact solve's pair is the equilibrium: its value is the exact one
-    reference, of = ((exact, "the exact J~") if exact is not None else
-                     (summary["value"], "the exact J~" if summary["solver"] == "exact" else "this pair's J~"))
+    reference, of = summary_reference(summary)
     return lines + [
         f"  closed-loop cost         {summary['closed_loop_cost']:.6g}  "
         f"({constant} = {summary['lqg_constant']:.6g} + J~)",

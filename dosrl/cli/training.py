@@ -216,8 +216,13 @@ class ExactReference:
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
             return {}
+        if self.value is not None:
+            # the gap the value chart is read for, on its own axis (docs/training.md, "TensorBoard")
+            out["exact/value_gap"] = abs(ev.value - self.value)
         if self.value:
             out["exact/nash_conv_relative"] = nc["nash_conv"] / abs(self.value)
+            out["exact/nash_conv_percent"] = 100.0 * out["exact/nash_conv_relative"]
+            out["exact/value_gap_relative"] = out["exact/value_gap"] / abs(self.value)
         return out
 
 
@@ -413,9 +418,9 @@ class TrainingRun:
         return out
 
     def metrics(self) -> dict:
-        """The final point's exact NashConv, absolute and relative (tags of its scalars)."""
+        """The final point's exact NashConv, absolute, relative and in percent (tags of its scalars)."""
         p = self.history[-1] if self.history else {}
-        return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative")
+        return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative", "exact/nash_conv_percent")
                 if p.get(k) is not None and np.isfinite(p[k])}
 
     def summary(self, x: np.ndarray, y: np.ndarray, value: float | None) -> tuple[Solution, dict]:
