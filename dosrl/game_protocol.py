@@ -37,6 +37,16 @@ __all__ = ["Game", "PairEvaluation", "BestResponse", "NashConv", "PairAnalysis",
 PLAYERS = ("controller", "attacker")
 
 
+def _shape(state_shape, n_states: int) -> str:
+    """The game's shape for a repr: ``N = 15`` (one plant), ``K = 3, N = 15, 3,375 states`` (a
+    network; fewer states on its symmetric quotient); only the count where the shape is unknown."""
+    if not state_shape:
+        return f"{n_states:,} states"
+    if len(state_shape) == 1:
+        return f"N = {state_shape[0]}"
+    return f"K = {len(state_shape)}, N = {state_shape[0]}, {n_states:,} states"
+
+
 def _rate(p) -> str:
     """A rate (one plant) or the rates of every link (a network), for a repr."""
     return f"{p:.4f}" if np.ndim(p) == 0 else "[" + ", ".join(f"{v:.4f}" for v in np.asarray(p)) + "]"
@@ -56,10 +66,12 @@ class PairEvaluation:
     p_attack: float | np.ndarray
     arrival: np.ndarray
     stage_cost: np.ndarray  # r_s, the expected stage cost from state s, [S]
+    # the game's state_shape, (N,) or (N,) * K, for the repr (None: only the state count is known)
+    state_shape: tuple[int, ...] | None = None
 
     def __repr__(self) -> str:
         return (f"PairEvaluation(value = {self.value:.6g}, p_transmit = {_rate(self.p_transmit)}, "
-                f"p_attack = {_rate(self.p_attack)}, N = {self.stationary.shape[0]})")
+                f"p_attack = {_rate(self.p_attack)}, {_shape(self.state_shape, self.stationary.shape[0])})")
 
 
 @dataclass(frozen=True, repr=False)
@@ -70,13 +82,14 @@ class BestResponse:
     value: float
     relative_values: np.ndarray  # [S]
     actions: np.ndarray  # [S] int
+    state_shape: tuple[int, ...] | None = None  # as in PairEvaluation
 
     def policy(self, n_actions: int) -> np.ndarray:
         """The reply as a one-hot policy ``[S, n_actions]``."""
         return np.eye(n_actions)[self.actions]
 
     def __repr__(self) -> str:
-        return f"BestResponse(value = {self.value:.6g}, {self.actions.shape[0]} states)"
+        return f"BestResponse(value = {self.value:.6g}, {_shape(self.state_shape, self.actions.shape[0])})"
 
 
 @dataclass(frozen=True, repr=False)

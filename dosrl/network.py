@@ -303,7 +303,8 @@ class NetworkGame(PairAnalysis):
         mu = stationary_distribution(P)
         p_t, p_a = self._link_rates(mu, x, y)
         return PairEvaluation(value=W, relative_values=u, stationary=mu, p_transmit=p_t, p_attack=p_a,
-                              arrival=np.einsum("si,sj,ijk->sk", x, y, self.link_success), stage_cost=r)
+                              arrival=np.einsum("si,sj,ijk->sk", x, y, self.link_success), stage_cost=r,
+                              state_shape=self.state_shape)
 
     def reply_mdp(self, policy: np.ndarray, player: str) -> tuple[np.ndarray, sp.csr_array]:
         """The MDP ``player`` faces when the other plays ``policy``: ``cost [S, k]``, ``T [S k, S]``
@@ -323,7 +324,7 @@ class NetworkGame(PairAnalysis):
         iteration on the factored MDP)."""
         cost, T = self.reply_mdp(policy, checks.choice("player", player, ("controller", "attacker")))
         return BestResponse(*mdp_policy_iteration(cost, T, eta=self.eta_objective if eta is None else float(eta),
-                                                  maximise=player == "attacker"))
+                                                  maximise=player == "attacker"), self.state_shape)
 
     def stationary(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return stationary_distribution(self.pair_chain(x, y)[1])

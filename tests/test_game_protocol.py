@@ -187,3 +187,35 @@ def test_the_command_layer_looks_at_the_kind_of_game_once():
     hits = [(p.name, i) for p in cli.glob("*.py") for i, line in enumerate(p.read_text().splitlines())
             if re.search(r"isinstance\(.*NetworkGame", line)]
     assert len(hits) <= 1, hits
+
+
+def test_reprs_name_k_and_n_of_a_network_and_n_of_a_plant():
+    from dosrl.network_quotient import quotient
+
+    # K = 3, N = 15: 15^3 = 3375 product states; the repr must not call the state count N
+    net = dosrl.build_model(["game=network", "game.plants=[null,null,null]", "game.N=15", "game.lam_a=0.5"],
+                            warn=False)[1]
+    assert (net.K, net.N, net.n_states) == (3, 15, 15 ** 3)
+    x, y = random_pair(net, seed=3)
+    for result in (net.evaluate_pair(x, y), net.best_response(x, "attacker")):
+        text = repr(result)
+        assert "K = 3" in text and "N = 15" in text and "3,375 states" in text, text
+        assert "N = 3375" not in text
+    assert "K = 3, N = 15" in repr(net)
+    # the symmetric quotient: sorted holding times, C(15 + 2, 3) = 680 states of the same K and N
+    q = quotient(net)
+    assert q.n_states == 680
+    qx, qy = random_pair(q, seed=4)
+    text = repr(q.evaluate_pair(qx, qy))
+    assert "K = 3, N = 15" in text and "680 states" in text, text
+    assert "K = 3, N = 15" in repr(q)
+    # one plant: N is its truncation, and there is no K
+    plant = dosrl.build_model(["game.N=15"], warn=False)[1]
+    px, py = random_pair(plant, seed=5)
+    for result in (plant.evaluate_pair(px, py), plant.best_response(py, "controller")):
+        text = repr(result)
+        assert "N = 15" in text and "K =" not in text, text
+    assert "N = 15" in repr(plant)
+    # built by hand without a shape (the field is optional): the state count only
+    bare = BestResponse(1.0, np.zeros(4), np.zeros(4, dtype=int))
+    assert "4 states" in repr(bare) and "N =" not in repr(bare)
