@@ -27,8 +27,8 @@ from .game import fingerprint_diff
 FORMAT = "dosrl-policy"
 VERSION = 2  # 2: game fingerprint, exact value of the pair, learner settings; data-only payload
 
-__all__ = ["save_checkpoint", "load_checkpoint", "check_signature", "check_fingerprint", "atomic_write_json",
-           "atomic_write_npz", "CheckpointError", "FORMAT", "VERSION"]
+__all__ = ["save_checkpoint", "load_checkpoint", "check_signature", "check_fingerprint", "config_differences",
+           "atomic_write_json", "atomic_write_npz", "CheckpointError", "FORMAT", "VERSION"]
 
 
 class CheckpointError(ConfigError):
@@ -121,15 +121,75 @@ def load_checkpoint(path) -> dict:
     return data
 
 
-def check_fingerprint(data: dict, game, path="checkpoint") -> None:
+# The config key behind each field of a game's fingerprint or signature, so that a refusal names
+# what to change (docs/configuration.md): one key, or the keys that set a derived field.
+_KEY_OF = {"N": "game.N", "lam": "game.lam", "lam_a": "game.lam_a", "c_s": "game.c_s", "c_a": "game.c_a",
+           "max_tx": "game.max_tx", "max_jam": "game.max_jam", "objective": "game.objective", "eta": "game.eta",
+           "horizon": "game.horizon", "force_last": "game.force_last", "K": "the number of game.plants (K)"}
+_SET_BY = {
+    "success": "game.lam, game.lam_a, or game.success / the power game's keys",
+    "cost_controller": "game.c_s, or game.cost_controller / game.tx_price",
+    "cost_attacker": "game.c_a, or game.cost_attacker / game.jam_price",
+    "state_cost": "system.* and game.N",
+    "state_costs": "system.*, game.plants and game.N",
+    "network": "the game group (game=network or not)",
+    "n_states": "game.N and game.plants",
+    "n_controller": "the controller's actions: game.success, game.tx_power, game.max_tx",
+    "n_attacker": "the attacker's actions: game.success, game.jam_power, game.max_jam",
+}
+_SHORT = 60  # a value longer than this (a state-cost table) is not quoted in a refusal
+
+
+def _quoted(value) -> str | None:
+    text = json.dumps(value, default=_json_default)
+    return text if len(text) <= _SHORT else None
+
+
+def _field_difference(field: str, saved, here) -> str:
+    """``game.lam_a = 0.4 in the checkpoint, 0.5 here``, or for a derived field the keys that set it."""
+    name = _KEY_OF.get(field) or (f"{field} (set by {_SET_BY[field]})" if field in _SET_BY else field)
+    a, b = _quoted(saved), _quoted(here)
+    return f"{name} = {a} in the checkpoint, {b} here" if a is not None and b is not None else name
+
+
+def _flat(node, prefix: str) -> dict:
+    if isinstance(node, dict):
+        out = {}
+        for key, value in node.items():
+            out.update(_flat(value, f"{prefix}.{key}"))
+        return out
+    return {prefix: node}
+
+
+def config_differences(saved: dict | None, here: dict | None, sections=("system", "game")) -> list[str]:
+    """``game.lam_a = 0.4 in the checkpoint, 0.5 here`` for every key of the model's sections
+    (``system``, ``game``) whose value differs between two resolved configs."""
+    if not isinstance(saved, dict) or not isinstance(here, dict):
+        return []
+    a = {k: v for s in sections for k, v in _flat(saved.get(s), s).items()}
+    b = {k: v for s in sections for k, v in _flat(here.get(s), s).items()}
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key not in a or key not in b or a[key] != b[key]:
+            shown = [("absent" if key not in d else _quoted(d[key]) or "a long value") for d in (a, b)]
+            out.append(f"{key} = {shown[0]} in the checkpoint, {shown[1]} here")
+    return out
+
+
+def check_fingerprint(data: dict, game, path="checkpoint", config: dict | None = None) -> None:
     """Refuse a checkpoint made for another game: any difference in the game's fingerprint
-    (success matrix, action costs, state-cost table, N, objective, eta, horizon, force_last)."""
+    (success matrix, action costs, state-cost table, N, objective, eta, horizon, force_last).
+    The refusal names the config keys that differ, with both values: from the checkpoint's stored
+    config against ``config`` (this run's, resolved) where given, else the fingerprint's fields."""
     saved = data.get("fingerprint")
     if not isinstance(saved, dict):
         raise CheckpointError(f"{path} holds no game fingerprint: it cannot be matched to a game")
-    diff = fingerprint_diff(saved, game.fingerprint())
+    here = game.fingerprint()
+    diff = fingerprint_diff(saved, here)
     if diff:
-        raise CheckpointError(f"{path} was made for another game (it differs in {', '.join(diff)})")
+        parts = config_differences(data.get("config"), config) if config is not None else []
+        parts = parts or [_field_difference(k, saved.get(k), here.get(k)) for k in diff]
+        raise CheckpointError(f"{path} was made for another game: {'; '.join(parts)}")
 
 
 def check_signature(data: dict, game, path="checkpoint") -> None:
@@ -137,5 +197,5 @@ def check_signature(data: dict, game, path="checkpoint") -> None:
     want, have = game.signature(), data["signature"]
     diff = [k for k in want if have.get(k) != want[k]]
     if diff:
-        parts = ", ".join(f"{k} = {have.get(k)} (this game: {want[k]})" for k in diff)
-        raise CheckpointError(f"{path} was made for another game: {parts}")
+        parts = "; ".join(_field_difference(k, have.get(k), want[k]) for k in diff)
+        raise CheckpointError(f"{path} was made for another game, which its policies do not fit: {parts}")

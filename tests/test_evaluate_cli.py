@@ -84,7 +84,8 @@ def _bad_files(tmp_path, checkpoint):
 
 @pytest.mark.parametrize("case, words", [
     ("missing", "does not exist"), ("foreign", "corrupt or not a dosrl checkpoint"),
-    ("tampered", "another game (it differs in cost_controller)"), ("other_N", "N = 50 (this game: 40)"),
+    ("tampered", "another game: cost_controller (set by game.c_s"),
+    ("other_N", "game.N = 50 in the checkpoint, 40 here"),
     ("nothing", "nothing to evaluate"), ("bad_env", "eval.env"), ("bad_tilt", "eval.tilt = 1.5 is outside"),
 ])
 @pytest.mark.slow
@@ -109,7 +110,7 @@ def test_bad_checkpoints_and_settings(tmp_path, checkpoint, case, words):
 @pytest.mark.parametrize("case, words", [
     ("bad", "corrupt or not a dosrl checkpoint"), ("truncated", "corrupt or not a dosrl checkpoint"),
     ("foreign", "corrupt or not a dosrl checkpoint"), ("old", "format version 1"),
-    ("tampered", "another game (it differs in cost_controller)"), ("multilevel", "n_controller"),
+    ("tampered", "another game: cost_controller (set by game.c_s"), ("multilevel", "n_controller"),
 ])
 @pytest.mark.slow
 def test_checkpoints_are_data_of_one_game(tmp_path, checkpoint, case, words):

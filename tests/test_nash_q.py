@@ -222,19 +222,49 @@ def test_cli_resume_refusals(tmp_path):
     cases = [
         (NashQSettings(batch=10000, eps_decay_steps=1500000), game, ckpt, "solver.batch = 10000 (checkpoint: 20000)"),
         (NashQSettings(batch=20000, eps_decay_steps=1500000, omega=0.8), game, ckpt, "solver.omega = 0.8"),
-        (same, other, ckpt, "another game (it differs in state_cost)"),
+        # without this run's config, the fingerprint's field and the keys that set it
+        (same, other, ckpt, "another game: state_cost (set by system.* and game.N)"),
         (same, game, tmp_path / "exact.pt", "made by solver=exact"),
         (same, game, tmp_path / "no_fingerprint.pt", "it has no 'fingerprint'"),
         (same, game, tmp_path / "nope.pt", "does not exist"),
     ]
     for settings, g, path, message in cases:
-        with pytest.raises(CheckpointError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        with pytest.raises(CheckpointError, match=re.escape(message)):
             load_resume_state(path, g, "nash_q", settings)
     # a longer budget, other intervals and a time limit may change
     assert load_resume_state(ckpt, game, "nash_q", NashQSettings(batch=20000, eps_decay_steps=1500000, steps=10**9))
     proc = run_dosrl(tmp_path, *TINY, "solver.steps=700000", "solver.eval_every=100000", "solver.time_limit=600",
                      f"solver.resume={ckpt}", run="longer")
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_a_resume_on_another_game_names_the_keys_that_differ(tmp_path):
+    from dosrl.checkpoint import CheckpointError, check_fingerprint, check_signature
+    from dosrl.config import build_model
+
+    args = [a for a in TINY if not a.startswith("game.lam_a=")] + ["threads=1"]
+    assert run_dosrl(tmp_path, *args, "game.lam_a=0.4", "solver.steps=40000", run="base").returncode == 0
+    ckpt = _summary(tmp_path, "base")["checkpoint"]
+    proc = run_dosrl(tmp_path, *args, "game.lam_a=0.5", "solver.steps=80000", f"solver.resume={ckpt}", run="other")
+    assert proc.returncode == 2, proc.stderr[-1500:]
+    (line,) = proc.stderr.strip().splitlines()
+    # the key as the command line spells it, and both values; nothing else of the game differs
+    assert "another game" in line and "game.lam_a = 0.4 in the checkpoint, 0.5 here" in line, line
+    assert "success" not in line and "game.N" not in line
+    assert not (tmp_path / "other").exists()
+    # two keys at once, in process: the plant's too
+    data = torch.load(ckpt, weights_only=True)
+    config = {**data["config"], "game": {**data["config"]["game"], "N": 14},
+              "system": {**data["config"]["system"], "W": [[2.0, 0.0], [0.0, 1.0]]}}
+    _, game = build_model(["game.N=14", "game.lam_a=0.4", "system.W=[[2,0],[0,1]]"])
+    with pytest.raises(CheckpointError) as info:
+        check_fingerprint(data, game, "checkpoint x", config)
+    assert "game.N = 12 in the checkpoint, 14 here" in str(info.value)
+    assert "system.W = [[1.0, 0.0], [0.0, 1.0]] in the checkpoint, [[2.0, 0.0], [0.0, 1.0]] here" in str(info.value)
+    # policies that do not fit: the key, with both values
+    with pytest.raises(CheckpointError, match=re.escape("game.N = 12 in the checkpoint, 14 here")):
+        check_signature(data, game, "checkpoint x")
 
 
 @pytest.mark.slow

@@ -155,15 +155,16 @@ class LoopSettings:
         )
 
 
-def load_resume_state(path, game: Game, solver: str, settings: LearnerSettings) -> dict:
+def load_resume_state(path, game: Game, solver: str, settings: LearnerSettings, config: dict | None = None) -> dict:
     """The training state of a checkpoint to resume: refused unless it is this solver's, on
-    exactly this game, with the same settings (but for the step budget)."""
+    exactly this game, with the same settings (but for the step budget). ``config``, this run's
+    resolved config, lets a refusal name the game's keys that differ."""
     where = f"checkpoint {path}"
     data = load_checkpoint(path)
     if data["solver"] != solver:
         raise CheckpointError(f"{where} was made by solver={data['solver']}, not solver={solver}: "
                               "it cannot be resumed here")
-    check_fingerprint(data, game, where)
+    check_fingerprint(data, game, where, config)
     state = data.get("state") or {}
     saved = (state.get("learner") or {}).get("settings")
     if not isinstance(saved, dict):
@@ -269,7 +270,7 @@ class TrainingRun:
         device = str(cfg.get("device", "cpu"))
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
-        state = load_resume_state(loop.resume, game, solver, settings) if loop.resume else None
+        state = load_resume_state(loop.resume, game, solver, settings, resolved_config(cfg)) if loop.resume else None
 
         self.learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1),
                                            settings, device)
