@@ -47,3 +47,16 @@ def test_every_relative_link_resolves(page):
         if not (page.parent / path).resolve().is_file():
             broken.append(target)
     assert not broken, f"{page.relative_to(ROOT)}: links to missing files: {broken}"
+
+
+def test_the_docs_index_links_every_page_of_docs():
+    index = ROOT / "docs" / "index.md"
+    linked = {(index.parent / t.split("#", 1)[0]).resolve() for t in relative_links(index.read_text(encoding="utf-8"))}
+    pages_of_docs = {p.resolve() for p in (ROOT / "docs").rglob("*.md") if p != index}
+    assert pages_of_docs, "docs/ has no pages"
+    missing = sorted(str(p.relative_to(ROOT)) for p in pages_of_docs - linked)
+    assert not missing, f"docs/index.md does not link {missing}"
+    # and the README's "Where next" points to it
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    where_next = readme[readme.index("Where next"):].split("\n\n", 1)[0]
+    assert "docs/index.md" in list(relative_links(where_next))
