@@ -155,15 +155,16 @@ class LoopSettings:
         )
 
 
-def load_resume_state(path, game: Game, solver: str, settings: LearnerSettings) -> dict:
+def load_resume_state(path, game: Game, solver: str, settings: LearnerSettings, config: dict | None = None) -> dict:
     """The training state of a checkpoint to resume: refused unless it is this solver's, on
-    exactly this game, with the same settings (but for the step budget)."""
+    exactly this game, with the same settings (but for the step budget). ``config``, this run's
+    resolved config, lets a refusal name the game's keys that differ."""
     where = f"checkpoint {path}"
     data = load_checkpoint(path)
     if data["solver"] != solver:
         raise CheckpointError(f"{where} was made by solver={data['solver']}, not solver={solver}: "
                               "it cannot be resumed here")
-    check_fingerprint(data, game, where)
+    check_fingerprint(data, game, where, config)
     state = data.get("state") or {}
     saved = (state.get("learner") or {}).get("settings")
     if not isinstance(saved, dict):
@@ -216,8 +217,13 @@ class ExactReference:
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
             return {}
+        if self.value is not None:
+            # the gap the value chart is read for, on its own axis (docs/training.md, "TensorBoard")
+            out["exact/value_gap"] = abs(ev.value - self.value)
         if self.value:
             out["exact/nash_conv_relative"] = nc["nash_conv"] / abs(self.value)
+            out["exact/nash_conv_percent"] = 100.0 * out["exact/nash_conv_relative"]
+            out["exact/value_gap_relative"] = out["exact/value_gap"] / abs(self.value)
         return out
 
 
@@ -264,7 +270,7 @@ class TrainingRun:
         device = str(cfg.get("device", "cpu"))
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
-        state = load_resume_state(loop.resume, game, solver, settings) if loop.resume else None
+        state = load_resume_state(loop.resume, game, solver, settings, resolved_config(cfg)) if loop.resume else None
 
         self.learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1),
                                            settings, device)
@@ -413,9 +419,9 @@ class TrainingRun:
         return out
 
     def metrics(self) -> dict:
-        """The final point's exact NashConv, absolute and relative (tags of its scalars)."""
+        """The final point's exact NashConv, absolute, relative and in percent (tags of its scalars)."""
         p = self.history[-1] if self.history else {}
-        return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative")
+        return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative", "exact/nash_conv_percent")
                 if p.get(k) is not None and np.isfinite(p[k])}
 
     def summary(self, x: np.ndarray, y: np.ndarray, value: float | None) -> tuple[Solution, dict]:
