@@ -8,8 +8,9 @@ defaults:
 
 seed: 0
 device: cpu
-# torch CPU threads for this job (null: torch's default)
-threads: null
+# torch and BLAS threads of this job: auto (one per job, the fastest on a shared machine;
+# docs/configuration.md, "Threads"), an integer, or null (torch's default: one per core)
+threads: auto
 # Name of the policy checkpoint written into the run directory.
 checkpoint_name: policy.pt
 # After solving, score the saved policy by Monte Carlo into eval.json (keys as eval.* of
@@ -55,7 +56,7 @@ hydra:
         solver.steps, solver.time_limit  learners: env-step budget, and seconds (null: no limit)
         solver.resume                    learners: continue a checkpoint (same game and settings)
         solver.monitor_exact             learners: judge the pair by the exact solver while training
-        seed, device, threads            random seed, cpu | cuda, torch CPU threads (null: default)
+        seed, device, threads            random seed, cpu | cuda, torch and BLAS threads (auto: one per job)
         post_eval                        score the result by Monte Carlo into eval.json, e.g. 'post_eval={T: 1000000}'
         skip_existing                    skip a job whose run directory already holds this config's results
 

@@ -40,7 +40,7 @@ import numpy as np
 from .errors import ConfigError
 from .network import NetworkGame, _members
 
-__all__ = ["QuotientNetworkGame", "quotient", "quotient_size", "game_for_signature", "policy_at",
+__all__ = ["QuotientNetworkGame", "quotient", "quotient_size", "reduce_pair", "game_for_signature", "policy_at",
            "MAX_EXPAND_CELLS", "MAX_QUOTIENT_STATES", "MAX_QUOTIENT_CELLS"]
 
 # The quotient is solved in its factored form (dosrl.solvers.exact): its largest arrays are the
@@ -339,6 +339,29 @@ def quotient(game: NetworkGame) -> NetworkGame:
     if all(len(g) == 1 for g in groups):
         return game
     return QuotientNetworkGame(**_game_fields(game), groups=groups)
+
+
+def reduce_pair(game, controller: np.ndarray, attacker: np.ndarray, tol: float = 1e-12):
+    """``(game', controller', attacker')``: a pair over a network's product states moved onto the
+    game's symmetric quotient, where the game has one and the pair is invariant under every
+    permutation of identical links; else the pair as given, on ``game``.
+
+    Invariance is checked, never forced: the quotient's expansion of the pair's rows at the
+    representatives must give the pair back to ``tol`` (rounding of the averages at ties). A
+    symmetric pair's value, best replies and NashConv are then the quotient's, exactly, at a
+    fraction of the product space's cost (docs/networks.md, "The symmetric quotient"); a pair that
+    is not symmetric is judged on the product space."""
+    reduced = quotient(game) if isinstance(game, NetworkGame) else game
+    x, y = np.asarray(controller), np.asarray(attacker)
+    if (not isinstance(reduced, QuotientNetworkGame) or x.ndim != 2
+            or len(x) != reduced.n_product_states or not reduced.fits_product()):
+        return game, x, y
+    rows = np.ravel_multi_index(tuple(reduced.taus().T), reduced.state_shape)
+    xq, yq = x[rows], y[rows]
+    for full, rep, player in ((x, xq, "controller"), (y, yq, "attacker")):
+        if np.abs(reduced.expand(rep, player) - full).max() > tol:
+            return game, x, y
+    return reduced, xq, yq
 
 
 def _game_fields(game: NetworkGame) -> dict:

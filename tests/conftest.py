@@ -3,17 +3,17 @@ import warnings
 
 import numpy as np
 import pytest
-import torch
 
+from dosrl.cli.runtime import apply_threads, resolve_threads
 from dosrl.game import make_game
 from dosrl.system import make_system
 
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    # pytest -n 2: two workers on two cores, one thread each (and in the commands they start),
-    # not two threads each fighting for the other's core
-    torch.set_num_threads(1)
-    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(_var, "1")
+# The threads of the commands' threads=auto, in or out of pytest-xdist: one torch and one BLAS
+# thread per process (the commands the tests start run with threads=auto, their default), not one
+# per core each fighting for the other's core (docs/configuration.md, "Threads")
+apply_threads(resolve_threads("auto"))
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 PAPER = dict(
     A=[[1.2, 1.0], [0.0, 1.0]], B=[[1.0], [2.0]], C=[[1.0, 1.0]],

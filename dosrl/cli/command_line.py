@@ -299,9 +299,32 @@ def check_command_line(overrides: list[str], config_name: str = "config", multir
         rest = [text if not o.is_sweep_override() else f"{o.get_key_element()}={_first_value(o)}"
                 for text, o in parsed if not (o.key_or_group in sweeps and not o.is_add())]
         try:
-            compose(config_name=config_name, overrides=rest + job)
+            cfg = compose(config_name=config_name, overrides=rest + job)
         except HydraException as exc:
             raise _Refused(str(exc).strip().splitlines()[0]) from None
+    _check_top_level(cfg, parsed, parser)
+
+
+def _check_top_level(cfg: DictConfig, parsed: list, parser) -> None:
+    """The job's own keys (``device``, ``threads``, ``seed`` ...: :mod:`.runtime`) at the door,
+    every value of a sweep over one of them included."""
+    from hydra.errors import HydraException
+
+    from ..errors import ConfigError
+    from .runtime import TOP_LEVEL, check_top_level, check_value
+
+    try:
+        check_top_level(cfg)
+        for _, o in parsed:
+            if o.key_or_group in TOP_LEVEL and o.is_sweep_override():
+                try:
+                    values = list(o.sweep_string_iterator())
+                except HydraException:  # interval(): not a list of values to check here
+                    continue
+                for v in values:
+                    check_value(o.key_or_group, parser.parse_override(f"{o.key_or_group}={v}").value())
+    except ConfigError as exc:
+        raise _Refused(str(exc)) from None
 
 
 def _refuse_shared_eval_out(parsed: list, first: DictConfig, parser) -> None:

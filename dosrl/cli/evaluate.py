@@ -34,7 +34,7 @@ from ..evaluate import best_response, nash_conv
 from ..network_quotient import game_for_signature
 from ..policies import random_policy, threshold_policy
 from ..solvers.nash_q import NashQSettings, QLearningAttacker
-from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, task_overrides
+from .hydra_config import CONF_DIR, build, guarded, plain, run_dir, start_job, task_overrides
 from .kinds import kind_of
 from .report import format_eval, nash_conv_percent, verdict, write_outputs
 
@@ -192,6 +192,7 @@ def adaptive_attacker_run(cfg, game, controller, source: str) -> dict:
 
 @guarded
 def evaluate_command(cfg: DictConfig) -> dict:
+    start_job(cfg)  # device, threads, seed ... checked (and at the door, before Hydra); threads set
     if cfg.get("checkpoint") and cfg.get("policy"):
         raise ConfigError("give either checkpoint=PATH or policy=threshold|random, not both")
     mode = str(cfg.eval.attacker)

@@ -25,7 +25,7 @@ from ..game import SchedulingGame
 from ..system import LinearSystem
 
 __all__ = ["CONF_DIR", "compose", "build", "plain", "run_dir", "task_overrides", "resolved_config", "config_hash",
-           "finished", "guarded", "JobFailed", "job_console"]
+           "finished", "guarded", "JobFailed", "job_console", "job_log", "start_job", "concurrent_jobs", "Interrupted"]
 
 CONF_DIR = conf_dir()
 
@@ -38,12 +38,36 @@ def plain(node) -> dict:
 
 
 def build(cfg: DictConfig, warn: bool = True) -> tuple[LinearSystem, SchedulingGame]:
-    """The system and the game of a composed config (and the job's torch thread count)."""
-    if cfg.get("threads"):
-        import torch
-
-        torch.set_num_threads(int(cfg.threads))
+    """The system and the game of a composed config."""
     return model_from_config({"system": plain(cfg.system), "game": plain(cfg.game)}, warn=warn)
+
+
+def concurrent_jobs() -> int:
+    """How many jobs of this run may run at once: 1, or a multirun launcher's parallel jobs
+    (joblib's ``n_jobs``, -1 meaning one per core; submitit's jobs each get their own machine)."""
+    import os
+
+    hc = _hydra()
+    if hc is None or hc.mode != RunMode.MULTIRUN:
+        return 1
+    n = hc.launcher.get("n_jobs") if "n_jobs" in hc.launcher else None
+    if n is None:
+        return 1
+    n = int(n)
+    return os.cpu_count() or 1 if n < 0 else max(n, 1)
+
+
+def start_job(cfg: DictConfig) -> dict:
+    """A job's first step: its top-level keys checked (:mod:`.runtime`), its threads set, and its
+    resolved config written to the job's log (``dosrl.log``)."""
+    from .runtime import apply_threads, check_top_level, resolve_threads
+
+    top = check_top_level(cfg)
+    apply_threads(resolve_threads(top.get("threads", "auto"), concurrent_jobs()))
+    if _hydra() is not None:
+        _LOG.info("resolved config:\n%s", OmegaConf.to_yaml({k: v for k, v in resolved_config(cfg).items()
+                                                             if k != "hydra"}).rstrip())
+    return top
 
 
 def compose(overrides: list[str] | None = None, config_name: str = "config") -> DictConfig:
@@ -123,10 +147,12 @@ def _remove_refused_run(path: Path) -> None:
         return
     user_dir = any(o.split("=", 1)[0].lstrip("+") == "hydra.run.dir" for o in hc.overrides.hydra)
     if hc.mode == RunMode.RUN and not user_dir:
-        try:  # Hydra's dated folder, if this run was its only content
-            path.parent.rmdir()
-        except OSError:
-            pass
+        # Hydra's dated folder, if this run was its only content, and outputs/ above it likewise
+        for folder in (path.parent, path.parent.parent):
+            try:
+                folder.rmdir()
+            except OSError:
+                return
 
 
 def _format_warning(message, category, filename, lineno, line=None):
@@ -142,6 +168,9 @@ def _format_warning(message, category, filename, lineno, line=None):
 
 _PRINTED = logging.getLogger("dosrl.console")
 _PRINTED.propagate = False  # only to the job's log files, never back to the console
+# the job's own lines (its config, progress, a failure's traceback): to the log file only, too
+_LOG = logging.getLogger("dosrl.job")
+_LOG.propagate = False
 # logger -> the module that installs its own handler when imported
 _OWN_HANDLERS = {"torchrl": "torchrl._utils", "tensordict": "tensordict.utils"}
 
@@ -218,7 +247,9 @@ def job_console():
         elif not any(isinstance(f, _AfterImport) and f.module == module for f in sys.meta_path):
             sys.meta_path.insert(0, _AfterImport(module, name))
     saved, _PRINTED.handlers[:] = list(_PRINTED.handlers), files
+    saved_log, _LOG.handlers[:] = list(_LOG.handlers), files
     _PRINTED.setLevel(logging.INFO)
+    _LOG.setLevel(logging.INFO)
     out = sys.stdout
     sys.stdout = tee = _Tee(out)
     try:
@@ -227,6 +258,22 @@ def job_console():
         tee.close()
         sys.stdout = out
         _PRINTED.handlers[:] = saved
+        _LOG.handlers[:] = saved_log
+
+
+def job_log() -> logging.Logger:
+    """The logger of the job's own lines: the run's log file (``dosrl.log``) only."""
+    return _LOG
+
+
+class Interrupted(Exception):
+    """A job stopped by SIGINT or SIGTERM after writing what it had: exits ``128 + signum``."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
 
 
 def guarded(task):
@@ -237,7 +284,20 @@ def guarded(task):
         warnings.formatwarning = _format_warning
         try:
             with job_console():
-                return task(cfg)
+                try:
+                    return task(cfg)
+                except ConfigError as exc:
+                    _LOG.error("refused: %s", exc)
+                    raise
+                except Interrupted as exc:
+                    _LOG.warning("%s: the checkpoint and summary.json (stopped: signal) hold the run so far", exc)
+                    raise
+                except Exception:
+                    _LOG.exception("the job failed")  # the traceback into dosrl.log; Hydra prints it too
+                    raise
+        except Interrupted as exc:
+            print(f"dosrl: {exc}; the run so far is in {run_dir()}", file=sys.stderr, flush=True)
+            sys.exit(128 + exc.signum)
         except ConfigError as exc:
             _remove_refused_run(run_dir())
             hc = _hydra()

@@ -36,7 +36,8 @@ def make_summary(cfg: DictConfig, game: Game, solver: str, controller: np.ndarra
     """``summary.json`` of any game: the pair judged exactly (:func:`dosrl.policy_summary`), the
     game's own keys (:meth:`Game.summary <dosrl.game_protocol.Game.summary>`), the closed loop's
     cost (the LQG constant plus the value; a finite horizon's constant is the solver's) and the run's."""
-    ps = policy_summary(game, controller, attacker)
+    judged = (extra or {}).pop("_policy_summary", None)  # the training monitor's judgement of this very pair
+    ps = judged if judged is not None else policy_summary(game, controller, attacker)
     own = game.summary(controller, attacker)
     lqg = (extra or {}).get("lqg_constant", own["lqg_constant"])  # a finite horizon's: time-varying S_k
     summary = {

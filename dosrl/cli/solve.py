@@ -9,6 +9,8 @@ write ``summary.json`` and a policy checkpoint into the run directory.
 
 from __future__ import annotations
 
+import signal
+
 import hydra
 from omegaconf import DictConfig
 
@@ -16,10 +18,11 @@ from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game_protocol import Game
-from ..network_quotient import quotient
+from ..network_quotient import quotient, reduce_pair
 from ..solvers.exact import Solution, solve, solve_finite
 from .hydra_config import (
     CONF_DIR,
+    Interrupted,
     build,
     config_hash,
     finished,
@@ -27,6 +30,7 @@ from .hydra_config import (
     plain,
     resolved_config,
     run_dir,
+    start_job,
     task_overrides,
 )
 from .kinds import kind_of
@@ -55,6 +59,7 @@ def run_exact(cfg: DictConfig, game: Game) -> tuple[Solution, dict]:
 
 @guarded
 def solve_command(cfg: DictConfig) -> dict:
+    start_job(cfg)  # device, threads, seed ... checked (and at the door, before Hydra); threads set
     solver = str(cfg.solver.name)
     checks.choice("solver.name", solver, SOLVERS + PLANNERS)
     _, game = build(cfg)
@@ -82,6 +87,13 @@ def solve_command(cfg: DictConfig) -> dict:
         from .training import train
 
         sol, extra = train(cfg, game, out, solver)  # checkpoints as it goes, with its training state
+        if extra["stopped"] == "signal":
+            write_outputs(out, interrupted_summary(cfg, game, solver, ckpt, extra, fingerprint))
+            raise Interrupted(signal.Signals[extra["signal"]].value)
+        # a symmetric pair of identical links is judged and written on the quotient, as solver=exact's
+        game, sol.controller, sol.attacker, judged = (extra.pop("_judged") if "_judged" in extra
+                                                      else (*reduce_pair(game, sol.controller, sol.attacker), None))
+        extra["_policy_summary"] = judged
     summary = make_summary(cfg, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
     if post_eval:  # score the saved policy by Monte Carlo, as python -m dosrl.evaluate would
         if sol.controller.ndim == 3:
@@ -100,6 +112,17 @@ def solve_command(cfg: DictConfig) -> dict:
     print(kind.format_report(summary, game), flush=True)
     print(f"  summary: {out / 'summary.json'}", flush=True)
     return {k: v for k, v in summary.items() if not k.startswith("_") and k not in ("policy", "history")}
+
+
+def interrupted_summary(cfg: DictConfig, game: Game, solver: str, ckpt, extra: dict, fingerprint: str) -> dict:
+    """``summary.json`` of a learner stopped by a signal: the training figures so far and the last
+    evaluation's exact ones (``null`` where none was made), ``stopped: signal``, ``complete: false``."""
+    last = extra.get("_last_point") or {}
+    return {"solver": solver, "objective": game.objective, "stopped": "signal", "signal": extra["signal"],
+            "complete": False, "config_hash": fingerprint, "checkpoint": str(ckpt), "seed": int(cfg.seed),
+            "value": last.get("exact/value"), "nash_conv": last.get("exact/nash_conv"),
+            "nash_conv_percent": last.get("exact/nash_conv_percent"), "judged_at_env_steps": last.get("env_steps"),
+            "solve_s": extra["train_s"], **{k: v for k, v in extra.items() if not k.startswith("_")}}
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")

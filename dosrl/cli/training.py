@@ -10,7 +10,11 @@ ends a run). The exact analysis lives here, in the command layer, and never in a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
+import signal
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -24,15 +28,16 @@ from .. import checks, matrix_game
 from ..checkpoint import CheckpointError, check_fingerprint, load_checkpoint, save_checkpoint
 from ..envs import SchedulingGameEnv
 from ..errors import ConfigError
-from ..evaluate import evaluate_pair, nash_conv, thresholds
+from ..evaluate import evaluate_pair, policy_summary, thresholds
 from ..game_protocol import Game
+from ..network_quotient import quotient, reduce_pair
 from ..solvers.exact import Solution, solve
 from ..solvers.learning import Learner, LearnerSettings
 from ..solvers.minimax_dqn import DQNSettings, MinimaxDQN
 from ..solvers.model_based import ModelBased, ModelBasedSettings
 from ..solvers.nash_q import NashQ, NashQSettings
 from .figures import policy_figure, stage_value_figure
-from .hydra_config import plain, resolved_config, task_overrides
+from .hydra_config import job_log, plain, resolved_config, task_overrides
 from .kinds import kind_of
 from .monitor import Monitor
 
@@ -186,8 +191,9 @@ class ExactReference:
 
     def __init__(self, game: Game):
         self.game, self.solution, self.failed = game, None, None
+        self.last: tuple | None = None  # (env steps, game, x, y, policy_summary) of the latest judgement
         try:
-            self.solution = solve(game)
+            self.solution = solve(quotient(game))  # identical links: on the symmetric quotient, as solver=exact
         except Exception as exc:  # noqa: BLE001 - monitoring must never end a training run
             self._fail(exc)
 
@@ -204,24 +210,31 @@ class ExactReference:
     def value(self) -> float | None:
         return None if self.solution is None else float(self.solution.value)
 
-    def judge(self, x: np.ndarray, y: np.ndarray) -> dict:
+    def judge(self, x: np.ndarray, y: np.ndarray, steps: int = -1) -> dict:
+        """The pair's exact figures (TensorBoard's ``exact/*``), from one :func:`policy_summary`; a
+        symmetric pair of a network with identical links is judged on the quotient, exactly and far
+        faster (:func:`~dosrl.network_quotient.reduce_pair`). The judgement is kept (:attr:`last`)
+        for the run's summary."""
         if not self.active:
             return {}
         try:
-            nc, ev = nash_conv(self.game, x, y), evaluate_pair(self.game, x, y)
+            game, xr, yr = reduce_pair(self.game, x, y)
+            ps = policy_summary(game, xr, yr)
+            self.last = (steps, game, xr, yr, ps)
+            p_t, p_a = ps["p_transmit"], ps["p_attack"]
             # a network's rates are per link: one scalar each
-            rates = ({"exact/p_transmit": ev.p_transmit, "exact/p_attack": ev.p_attack} if np.ndim(ev.p_transmit) == 0
-                     else {**{f"exact/p_transmit_{k}": float(p) for k, p in enumerate(ev.p_transmit)},
-                           **{f"exact/p_attack_{k}": float(p) for k, p in enumerate(ev.p_attack)}})
-            out = {"exact/nash_conv": nc["nash_conv"], "exact/value": ev.value, **rates}
+            rates = ({"exact/p_transmit": p_t, "exact/p_attack": p_a} if np.ndim(p_t) == 0
+                     else {**{f"exact/p_transmit_{k}": float(p) for k, p in enumerate(p_t)},
+                           **{f"exact/p_attack_{k}": float(p) for k, p in enumerate(p_a)}})
+            out = {"exact/nash_conv": ps["nash_conv"], "exact/value": ps["value"], **rates}
         except Exception as exc:  # noqa: BLE001
             self._fail(exc)
             return {}
         if self.value is not None:
             # the gap the value chart is read for, on its own axis (docs/training.md, "TensorBoard")
-            out["exact/value_gap"] = abs(ev.value - self.value)
+            out["exact/value_gap"] = abs(ps["value"] - self.value)
         if self.value:
-            out["exact/nash_conv_relative"] = nc["nash_conv"] / abs(self.value)
+            out["exact/nash_conv_relative"] = ps["nash_conv"] / abs(self.value)
             out["exact/nash_conv_percent"] = 100.0 * out["exact/nash_conv_relative"]
             out["exact/value_gap_relative"] = out["exact/value_gap"] / abs(self.value)
         return out
@@ -241,6 +254,7 @@ def _next_multiple(steps: int, every: int) -> int:
 
 
 BAR_EVERY_S = 1.0  # the progress bar moves at least this often, evaluated or not
+EVAL_SHARE = 0.2  # the most of a run's time that wall-time evaluations may take
 FIGURE_SHARE = 0.1  # the most of a run's time that TensorBoard's images may take
 
 
@@ -258,6 +272,7 @@ class TrainingRun:
     """
 
     def __init__(self, cfg, game: Game, out_dir: Path, solver: str):
+        self.started = time.perf_counter()  # solver.time_limit counts from here (set-up included)
         self.game, self.solver = game, solver
         self.spec = spec = LEARNERS[solver]
         scfg = plain(cfg.solver)
@@ -298,6 +313,11 @@ class TrainingRun:
         self.last_figure = None
         self.stopped, self.train_s = "steps", 0.0
         self.t0, self.figure_s = time.perf_counter(), 0.0  # the loop's start; seconds spent on images
+        # the time limit's end; the seconds an evaluation and a checkpoint took, last time
+        self.deadline = math.inf if loop.time_limit is None else self.started + loop.time_limit
+        self.eval_s = self.save_s = 0.0
+        self.signal: int | None = None
+        self.log = job_log()
 
     # ---------------------------------------------------------------------------------------
 
@@ -324,7 +344,7 @@ class TrainingRun:
         if not self.network:
             point.update({"policy/threshold_controller": thresholds(x), "policy/threshold_attacker": thresholds(y)})
         if self.reference is not None:
-            point.update(self.reference.judge(x, y))
+            point.update(self.reference.judge(x, y, steps))
         if record:
             self.history.append(point)
             self.last_logged = steps
@@ -351,46 +371,109 @@ class TrainingRun:
             postfix["nash_conv"] = f"{p['exact/nash_conv']:.4g}" + ("" if rel is None else f" ({100 * rel:.3g}%)")
         self.mon.advance(steps, **postfix)
 
-    def save(self) -> tuple[np.ndarray, np.ndarray, float | None]:
-        """Checkpoint the current pair; returns it with its exact value."""
+    def save(self, value: float | None = None, judged: bool = False) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """Checkpoint the current pair (with its exact value, computed unless ``judged``); returns it.
+        A symmetric pair of identical links is stored on the quotient, as ``solver=exact`` stores
+        it: its representatives' rows, not the product space's (``dosrl.evaluate`` reads both)."""
+        t = time.perf_counter()
         x, y = self.learner.policy()
-        value = _pair_value(self.game, x, y)
+        game, xs, ys = reduce_pair(self.game, x, y)
+        if not judged:
+            value = _pair_value(game, xs, ys)
         st = self.learner.state_dict()
         if not self.loop.checkpoint_buffer:
             st.pop("buffer", None)
-        save_checkpoint(self.ckpt_path, solver=self.solver, signature=self.game.signature(),
-                        fingerprint=self.game.fingerprint(), controller=x, attacker=y, value=value,
+        save_checkpoint(self.ckpt_path, solver=self.solver, signature=game.signature(),
+                        fingerprint=game.fingerprint(), controller=xs, attacker=ys, value=value,
                         learned_estimate=self.learner.value_estimate, objective=self.game.objective,
                         config=self.config, overrides=self.overrides,
                         state={"learner": st, "history": self.history})
+        self.save_s = time.perf_counter() - t
         return x, y, value
 
+    # -- the time limit and signals ---------------------------------------------------------------
+
+    @property
+    def reserve(self) -> float:
+        """The seconds the run's end needs before the time limit: the final evaluation and the
+        final checkpoint, as long as they took last time."""
+        return self.eval_s + self.save_s
+
+    def fits(self, seconds: float) -> bool:
+        """Whether work of ``seconds`` still ends, with the run's end after it, within the time limit."""
+        return time.perf_counter() + seconds + self.reserve < self.deadline
+
+    def _on_signal(self, signum, frame) -> None:
+        """SIGINT or SIGTERM: stop at the next step boundary; a second signal acts as usual."""
+        self.signal = signum
+        signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM else signal.default_int_handler)
+
+    @contextlib.contextmanager
+    def signals(self):
+        """SIGINT and SIGTERM handled by :meth:`_on_signal` while the loop runs (main thread only)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        saved = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in saved.items():
+                signal.signal(s, h)
+
+    def evaluate(self, by_steps: bool) -> None:
+        """One evaluation (:meth:`log_point`), timed; the time it took sets the reserve."""
+        t = time.perf_counter()
+        self.log_point(record=by_steps)
+        self.eval_s = time.perf_counter() - t
+        p = self.last_point or {}
+        self.log.info("env steps %d, %.3g steps/s, %s", self.learner.env_steps,
+                      (self.learner.env_steps - self.start["env_steps"]) / max(time.perf_counter() - self.t0, 1e-9),
+                      ", ".join(f"{k} {p[k]:.6g}" for k in ("exact/nash_conv", "exact/nash_conv_percent",
+                                                          "exact/value") if p.get(k) is not None) or "not judged")
+
     def run(self) -> tuple[Solution, dict]:
-        """The loop: update, evaluate and checkpoint on their schedules, to the step budget or the
-        time limit; then the final point, the final checkpoint and :meth:`summary`."""
+        """The loop: update, evaluate and checkpoint on their schedules, to the step budget, the
+        time limit or a signal; then the final point, the final checkpoint and :meth:`summary`.
+
+        The time limit counts from the run's set-up to its final checkpoint: the loop stops where
+        the final evaluation and checkpoint (as long as they took last time) would cross it, and
+        an evaluation or a checkpoint that would cross it is skipped. The learner is told the
+        time left (``learner.deadline``), so that a long refresh is cut short. Evaluations take
+        at most ``EVAL_SHARE`` of the run: one longer than ``solver.eval_every_s`` spaces the
+        next ones out."""
         learner, loop = self.learner, self.loop
         self.t0 = t0 = time.perf_counter()
         next_t = t0 + loop.eval_every_s
-        while learner.env_steps < self.settings.steps:
-            if loop.time_limit is not None and time.perf_counter() - t0 >= loop.time_limit:
-                self.stopped = "time_limit"
-                break
-            learner.update()
-            now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
-            if by_steps or now >= next_t:
-                self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
-                self.log_point(record=by_steps)
-                # since the last evaluation's start; an evaluation longer than the interval
-                # leaves a whole interval for training
-                next_t = now + loop.eval_every_s
-                if time.perf_counter() >= next_t:
-                    next_t = time.perf_counter() + loop.eval_every_s
-            elif now - self.mon.bar_t >= BAR_EVERY_S:
-                self.advance_bar(learner.env_steps)
-            if learner.env_steps >= self.next_ckpt:
-                self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
-                self.save()
+        with self.signals():
+            while learner.env_steps < self.settings.steps:
+                if self.signal is not None:
+                    self.stopped = "signal"
+                    break
+                if not self.fits(0.0):
+                    self.stopped = "time_limit"
+                    break
+                learner.deadline = self.deadline - self.reserve
+                learner.update()
+                now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
+                if (by_steps or now >= next_t) and self.fits(self.eval_s):
+                    self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
+                    self.evaluate(by_steps)
+                    next_t = time.perf_counter() + max(loop.eval_every_s, self.eval_s * (1 - EVAL_SHARE) / EVAL_SHARE)
+                elif by_steps:  # it would cross the time limit: the final point follows instead
+                    self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
+                elif now - self.mon.bar_t >= BAR_EVERY_S:
+                    self.advance_bar(learner.env_steps)
+                if learner.env_steps >= self.next_ckpt:
+                    self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
+                    if self.fits(self.save_s):
+                        self.save()
+        learner.deadline = math.inf
         self.train_s = time.perf_counter() - t0
+        if self.stopped == "signal":  # no new exact judgement: the run so far, written at once
+            x, y, value = self.save(value=(self.last_point or {}).get("exact/value"), judged=True)
+            self.mon.close()
+            return self.summary(x, y, value)
         if self.last_point is not None and self.last_point["env_steps"] == learner.env_steps != self.last_logged:
             self.history.append(self.last_point)  # the run stopped right after a wall-time point: it is the final
             self.last_logged = learner.env_steps
@@ -398,10 +481,18 @@ class TrainingRun:
             self.log_point(final=True)
         elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
             self.figures(*learner.policy(), learner.env_steps)
-        x, y, value = self.save()
+        final = self.last_judgement()
+        x, y, value = self.save(value=final[4]["value"], judged=True) if final is not None else self.save()
         self.mon.hparams(self.hparams(), self.metrics())
         self.mon.close()
+        self.run_s = time.perf_counter() - self.started
+        self.log.info("stopped by %s after %.3g s (%d env steps)", self.stopped, self.run_s, learner.env_steps)
         return self.summary(x, y, value)
+
+    def last_judgement(self) -> tuple | None:
+        """The exact judgement of the pair the run ends with, if the monitor made it at the last step."""
+        last = self.reference.last if self.reference is not None else None
+        return last if last is not None and last[0] == self.learner.env_steps else None
 
     def hparams(self) -> dict:
         """The run's hyperparameters for TensorBoard: the solver, and the solver and game keys
@@ -428,9 +519,12 @@ class TrainingRun:
         """The learned pair and the summary fields every learner reports."""
         learner, reference, train_s = self.learner, self.reference, self.train_s
         sol = Solution(objective=self.game.objective, value=value, controller=x, attacker=y, solve_s=train_s)
+        final = self.last_judgement()
         extra = {
             "env_steps": learner.env_steps,
             "train_s": train_s,
+            "run_s": time.perf_counter() - self.started,  # set-up, loop and the final checkpoint
+            "time_limit": self.loop.time_limit,
             "env_steps_per_s": (learner.env_steps - self.start["env_steps"]) / max(train_s, 1e-9),  # this run's own
             "stopped": self.stopped,
             "exact_value": reference.value if reference is not None else None,
@@ -439,6 +533,11 @@ class TrainingRun:
             **self.spec.report(learner, self.settings, train_s, self.start),
             "history": self.history,
         }
+        if self.signal is not None:
+            extra["signal"] = signal.Signals(self.signal).name
+            extra["_last_point"] = self.last_point  # the latest evaluation, wall-time points included
+        if final is not None:  # the summary's exact judgement is this one (the pair has not moved since)
+            extra["_judged"] = final[1:]
         return sol, extra
 
 

@@ -10,6 +10,7 @@ Nothing here knows the game: learners see the environment only through its
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from typing import Protocol, runtime_checkable
 
@@ -42,6 +43,9 @@ class Learner(Protocol):
 
     settings: LearnerSettings
     env_steps: int  # environment steps taken so far (all parallel environments together)
+    # time.perf_counter() by which an update should return: the training loop's time limit, less
+    # what its end needs. A long inner loop (a refresh's sweeps) stops there; one step never does.
+    deadline: float = math.inf
 
     def update(self) -> None:
         """One batched step of every environment and the learning that follows it."""
@@ -124,6 +128,9 @@ class SamplingLearner:
 
     settings: LearnerSettings
     env_steps: int  # environment steps taken so far (all parallel environments together)
+    # time.perf_counter() by which an update should return: the training loop's time limit, less
+    # what its end needs. A long inner loop (a refresh's sweeps) stops there; one step never does.
+    deadline: float = math.inf
 
     def _setup(self, env, settings: LearnerSettings, device, sampler=None) -> tuple[int, int, int]:
         """Set up from the environment alone (or the ``sampler`` of it already built); returns

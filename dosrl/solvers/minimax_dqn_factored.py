@@ -20,6 +20,7 @@ smallest Bellman residual under it (model-free: no exact quantity). The design a
 from __future__ import annotations
 
 import math
+import time
 from itertools import combinations_with_replacement
 
 import numpy as np
@@ -452,7 +453,7 @@ class FactoredMinimaxQ(SamplingLearner):
             rho = float(self.weight @ (Vq - V))
             # the table holds every function: a damped sweep would move V by DAMPING span(T V - V)
             converged = DAMPING * span(Vq - V) <= s.tolerance * max(abs(rho), 1e-12)
-            if converged or k == sweeps:
+            if converged or k == sweeps or time.perf_counter() >= self.deadline:  # cut at the time limit
                 break
             # policy iteration: a damped sweep alone moves along a chain that cycles through the
             # holding times at ~1 state per sweep, and at a threshold of ~900 oscillated over
