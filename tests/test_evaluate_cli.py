@@ -151,3 +151,14 @@ def test_the_method_that_ran_is_recorded(paper_system):
         warnings.simplefilter("always")
         res = monte_carlo(transient, x, y, env="closed_loop", T=20_000, batch=1000)
     assert res.method == "kernel" and any("eval.method=kernel" in str(w.message) for w in caught)
+
+
+@pytest.mark.slow
+def test_threads_apply_to_a_checkpoint(tmp_path, checkpoint):
+    # a checkpoint's game is rebuilt from its stored config, not by build(): threads= must still hold
+    code = ("import sys, torch; torch.set_num_threads(2); from dosrl.cli.evaluate import main; "
+            f"sys.argv = ['dosrl.evaluate', 'checkpoint={checkpoint}', 'threads=1', 'eval.T=10000', "
+            f"'hydra.run.dir={tmp_path}/eval']; main(); print('threads', torch.get_num_threads())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "threads 1" in proc.stdout

@@ -8,15 +8,35 @@
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import torch
 
 from .. import checks
 
-__all__ = ["DEFAULT_BURN_IN", "NETWORK_KEYS", "PLANT_KEYS", "Budget", "MCResult", "batch_mean", "build_result"]
+__all__ = ["DEFAULT_BURN_IN", "NETWORK_KEYS", "PLANT_KEYS", "SINGLE_THREAD_BATCH", "Budget", "MCResult", "batch_mean",
+           "build_result", "step_threads"]
 
 DEFAULT_BURN_IN = {"scheduling": 0, "closed_loop": 200}
+
+# below this many environments a step's tensors are too small for intra-op threads to pay: on a
+# loaded machine each parallel section waited ~30 ms for its second thread, against 0.04 ms alone
+# (docs/evaluation.md, "Threads")
+SINGLE_THREAD_BATCH = 50_000
+
+
+@contextmanager
+def step_threads(batch: int):
+    """Run the per-step loop on one thread below :data:`SINGLE_THREAD_BATCH` environments
+    (the caller's setting restored after)."""
+    before = torch.get_num_threads()
+    if batch < SINGLE_THREAD_BATCH and before > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @dataclass

@@ -18,38 +18,18 @@ holding times are never capped there: ``e`` grows through ``A`` for as long as a
 
 from __future__ import annotations
 
-from contextlib import contextmanager
-
 import numpy as np
 import scipy.linalg as sla
 import torch
 
 from ..envs import PlantLoop
 from ..network import NetworkGame
-from .common import Budget
+from .common import SINGLE_THREAD_BATCH, Budget, step_threads
 
 __all__ = ["SINGLE_THREAD_BATCH", "ErrorLoops", "NetworkTables", "chunk_steps", "chunks", "link_patterns",
            "network_fused", "plant_blocks", "step_threads", "tilted_outcomes"]
 
 _CHUNK = 2_000_000  # uniforms (and normals) drawn per call: chunk steps x batch
-# below this many environments a step's tensors are too small for intra-op threads to pay: on a
-# loaded machine each parallel section waited ~30 ms for its second thread, against 0.04 ms alone
-SINGLE_THREAD_BATCH = 50_000
-
-
-@contextmanager
-def step_threads(batch: int):
-    """Run the per-step loop on one thread below :data:`SINGLE_THREAD_BATCH` environments
-    (the caller's setting restored after)."""
-    before = torch.get_num_threads()
-    if batch < SINGLE_THREAD_BATCH and before > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _cumulative(p: np.ndarray, dev) -> torch.Tensor:
     c = np.cumsum(p, axis=-1)
     c[..., -1] = np.inf  # every u < 1 falls inside the row, whatever the rounding

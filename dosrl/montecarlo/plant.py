@@ -26,7 +26,7 @@ from ..evaluate import (
     untruncated_value,
 )
 from ..game import SchedulingGame
-from .common import Budget, MCResult, batch_mean, build_result
+from .common import Budget, MCResult, batch_mean, build_result, step_threads
 from .fused import fused
 from .importance import choose_tilt, closed_loop_tilt, importance, importance_variance, tilt_bounds
 from .kernel import kernel, start_states
@@ -88,11 +88,12 @@ def plant_monte_carlo(game: SchedulingGame, controller: np.ndarray, attacker: np
     controller, attacker = np.asarray(controller, dtype=np.float64), np.asarray(attacker, dtype=np.float64)
     pred = _Prediction.of(game, controller, attacker, run)
     chosen, tilt = _choose_method(game, controller, attacker, pred, method, tilt)
-    if chosen == "importance":
-        res = importance(game, controller, attacker, run, pred.exact.value, pred.lqg_constant, tilt,
-                         untruncated=pred.untruncated_value, **pred.diagnostics())
-    else:
-        res = _plain(game, controller, attacker, run, pred, chosen, start)
+    with step_threads(run.batch):  # small per-step tensors: one thread (docs/evaluation.md, "Threads")
+        if chosen == "importance":
+            res = importance(game, controller, attacker, run, pred.exact.value, pred.lqg_constant, tilt,
+                             untruncated=pred.untruncated_value, **pred.diagnostics())
+        else:
+            res = _plain(game, controller, attacker, run, pred, chosen, start)
     res.requested_method = method
     return res
 
