@@ -126,3 +126,61 @@ def test_bad_settings_are_refused(heavy, paper_system):
     never = make_game(paper_system, N=10, lam_a=0.5, force_last=False)
     with pytest.raises(ConfigError, match="returns to 0"):
         monte_carlo(never, threshold_policy(10, 2, 10), threshold_policy(10, 2, 10), method="importance")
+
+
+def test_the_skipped_burn_in_has_the_law_of_the_stepped_one(heavy):
+    """The closed loop's burn-in is drawn, not stepped (docs/evaluation.md): the filter error it
+    draws has the steady posterior covariance Pbar (from the DARE) after 199 steps, and after 3
+    steps the covariance of stepping the recursion one step at a time; the holding times have the
+    law of the tilted channel walked by hand."""
+    import torch
+
+    from dosrl.montecarlo.common import Budget
+    from dosrl.montecarlo.importance import _SeparatedLoop, _skipped_states
+
+    game, x, y, _ = heavy
+    n = game.system.n_x
+    run = Budget.check("closed_loop", 200_000, 200_000, 200, 0, "cpu")
+    loop = _SeparatedLoop(game, run)
+    loop.skip(199, run.gen)
+    eps = loop.Z[:, :n].numpy()
+    assert np.allclose(np.cov(eps.T), game.system.Pbar, rtol=0.03, atol=0.02 * np.abs(game.system.Pbar).max())
+    drawn, stepped = _SeparatedLoop(game, run), _SeparatedLoop(game, run)
+    drawn.skip(3, run.gen)
+    for _ in range(3):  # an arrival every step: only the filter error's recursion matters here
+        stepped.step(torch.ones(run.batch, dtype=torch.int64), run.gen)
+    c_drawn, c_stepped = np.cov(drawn.Z[:, :n].numpy().T), np.cov(stepped.Z[:, :n].numpy().T)
+    assert np.allclose(c_drawn, c_stepped, rtol=0.03, atol=0.02 * np.abs(c_stepped).max())
+    # the holding times: tilted arrival probability per state, walked 5 steps by a numpy simulation
+    tilt = 0.3
+    joint = np.einsum("si,sj->sij", x, y)
+    joint[-1] = 0.0
+    joint[-1, 1, 1] = 1.0  # the forced (transmit, attack) at N - 1
+    arrive = (joint * tilt * game.success).sum((1, 2))
+    rng = np.random.default_rng(1)
+    s = np.zeros(run.batch, dtype=int)
+    for _ in range(5):
+        s = np.where(rng.random(run.batch) < arrive[s], 0, np.minimum(s + 1, game.N - 1))
+    tau = _skipped_states(game, x, y, tilt, 5, run).numpy()
+    for k in range(6):
+        p = np.mean(s == k)
+        assert abs(np.mean(tau == k) - p) < 5 * np.sqrt(p * (1 - p) / run.batch) + 1e-4
+
+
+def test_the_loop_runs_on_one_thread_below_the_batch_limit(heavy, monkeypatch):
+    """Small per-step tensors run on one torch thread (docs/evaluation.md, "Threads"); the
+    caller's setting comes back after."""
+    import torch
+
+    import dosrl.montecarlo.importance as imp
+
+    game, x, y, _ = heavy
+    seen, cycles = [], imp._cycles
+    monkeypatch.setattr(imp, "_cycles", lambda *a, **k: (seen.append(torch.get_num_threads()), cycles(*a, **k))[1])
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monte_carlo(game, x, y, T=20_000, batch=1000, method="importance")
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -359,6 +359,43 @@ class _SeparatedLoop:
     def keep(self, keep: torch.Tensor) -> None:
         self.Z, self.measuring = self.Z[keep], self.measuring[keep]
 
+    def skip(self, steps: int, gen: torch.Generator) -> None:
+        """Advance the filter error ``steps`` steps at once, drawn from its exact law: the burn-in.
+
+        Nothing is measured before the first arrival past the burn-in, and that arrival sets the
+        controller's error to the filter error, so only the filter error carries over; it is a
+        linear Gaussian recursion, untouched by the channel: ``eps_k = eps_0 G^k + v``, ``v`` of
+        covariance ``Sigma_k = G' Sigma_{k-1} G + H' H`` (row vectors). One draw replaces
+        ``steps`` steps of every environment (docs/evaluation.md, "Importance sampling")."""
+        n = self.n
+        G, H = self.Gt[:n, :n].cpu().numpy(), self.Ht[:, :n].cpu().numpy()
+        power, cov = np.eye(n), np.zeros((n, n))
+        for _ in range(steps):
+            power, cov = power @ G, G.T @ cov @ G + H.T @ H
+        chol = np.linalg.cholesky(0.5 * (cov + cov.T))
+        f64 = {"dtype": self.Z.dtype, "device": self.Z.device}
+        z = torch.randn(self.Z.shape[0], n, generator=gen, **f64)
+        self.Z[:, :n] = self.Z[:, :n] @ torch.as_tensor(power, **f64) + z @ torch.as_tensor(chol.T, **f64)
+
+
+def _skipped_states(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, tilt: float, steps: int,
+                    run: Budget) -> torch.Tensor:
+    """Capped holding times after ``steps`` steps of the tilted channel from 0, drawn from their
+    exact law (the burn-in :meth:`_SeparatedLoop.skip` stands for): a failure moves ``s`` to
+    ``min(s + 1, N - 1)``, an arrival to 0."""
+    arrive = (joint_law(game, controller, attacker) * (tilt * game.success)).sum((1, 2))
+    law = np.zeros(game.N)
+    law[0] = 1.0
+    for _ in range(steps):
+        nxt = np.zeros_like(law)
+        nxt[0] = law @ arrive
+        np.add.at(nxt, np.minimum(np.arange(1, game.N + 1), game.N - 1), law * (1.0 - arrive))
+        law = nxt
+    cdf = np.cumsum(law)
+    cdf[-1] = np.inf  # every u < 1 falls inside, whatever the rounding
+    u = torch.rand(run.batch, generator=run.gen, dtype=torch.float64, device=run.dev)
+    return torch.searchsorted(torch.as_tensor(cdf, dtype=torch.float64, device=run.dev), u, right=True).to(torch.int32)
+
 
 def _cycles(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, run: Budget, tilt: float):
     """Every environment runs whole cycles (holding time 0 to the next arrival) under the tilted
@@ -388,6 +425,12 @@ def _cycles(game: SchedulingGame, controller: np.ndarray, attacker: np.ndarray, 
     tau = torch.zeros(batch, dtype=torch.int32, device=run.dev)
     N1 = game.N - 1
     t, simulated, cycles, limit = 0, 0, 0, (burn_in + run.steps) * 1000 + 10**6
+    if closed and burn_in > 1:
+        # the burn-in but its last step, drawn from its exact law instead of stepped (it was 2/3
+        # of the work at T = 1e6); the skipped steps are not counted as simulated
+        t = burn_in - 1
+        loop.skip(t, gen)
+        tau = _skipped_states(game, controller, attacker, tilt, t, run)
     while tau.numel():
         B = tau.shape[0]
         # (draw overwrites its state argument: the scheduling tau is replaced right after)
