@@ -24,11 +24,12 @@ PLANT_PINS = {
     ("scheduling", "importance"): (567.2527132680342, 0.7252441450349897, 0.26011287172356606, 0.001205667839855306),
     ("closed_loop", "kernel"): (573.1983532442174, 1.6994758962295535, 0.2601, 0.00115),
     ("closed_loop", "fused"): (568.8110611963193, 1.6693259846869097, 0.25925, 0.00085),
-    # the closed loop's tilt now follows its untruncated cost with the Gaussian part (docs/evaluation.md)
-    ("closed_loop", "importance"): (570.869913634888, 1.417485075177728, 0.25986732032132726, 0.0012026049955417113),
+    # the closed loop's tilt now follows its untruncated cost with the Gaussian part, and its burn-in
+    # is drawn from its exact law rather than stepped (docs/evaluation.md): another random stream
+    ("closed_loop", "importance"): (574.1502987720605, 1.3835623419266672, 0.2605443548860437, 0.001303164259191472),
 }
 # ... and importance sampling's tilt and complete cycles
-IMPORTANCE_PINS = {"scheduling": (0.6960000000000001, 4393), "closed_loop": (0.6738876606680722, 4214)}
+IMPORTANCE_PINS = {"scheduling": (0.6960000000000001, 4393), "closed_loop": (0.6738876606680722, 4203)}
 # the network game below (T = 20,000 over 400 environments, seed 11, burn_in 30), as above
 NETWORK_PINS = {
     "scheduling": (15.941872913859841, 0.03535631117011926, [0.2136, 0.21435], [0.01525, 0.018]),

@@ -23,7 +23,6 @@ import warnings
 from pathlib import Path
 
 import hydra
-import torch
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
@@ -201,8 +200,6 @@ def evaluate_command(cfg: DictConfig) -> dict:
         raise ConfigError(f"eval.attacker = {mode!r} is not one of {list(ATTACKERS)}")
     eval_out(cfg)  # refused before the run, not after it
     data = load_checkpoint(cfg.checkpoint) if cfg.get("checkpoint") else None
-    if data is not None and cfg.get("threads"):  # build() sets them for policy=; a checkpoint's game skips it
-        torch.set_num_threads(int(cfg.threads))
     system, game = model_of_checkpoint(data, cfg, cfg.checkpoint) if data is not None else build(cfg)
     kind = kind_of(game)
     kind.check_evaluation(data, mode)
