@@ -20,7 +20,7 @@ from .test_cli import run_dosrl
 TINY = ["solver=nash_q", "game.N=12", "game.lam_a=0.5", "solver.batch=20000", "solver.eps_decay_steps=1500000",
         "solver.eval_every=500000", "solver.progress=false"]
 # what may differ between a resumed and an uninterrupted run: timings, paths and the command line
-RUN_SPECIFIC = {"train_s", "solve_s", "env_steps_per_s", "checkpoint", "config_hash"}
+RUN_SPECIFIC = {"train_s", "run_s", "solve_s", "env_steps_per_s", "checkpoint", "config_hash"}
 
 SMALL = NashQSettings(steps=4_000_000, seed=3)  # the default algorithm: variance_reduced
 ONLINE = NashQSettings(algorithm="online", steps=4_000_000, batch=20_000, eps_decay_steps=3_000_000, reset_prob=0.1,
@@ -277,7 +277,9 @@ def test_cli_time_limit_monitor_figures_and_checkpoint_value(tmp_path):
     proc = run_dosrl(tmp_path, *TINY, "solver.steps=1000000000000", "solver.time_limit=3", run="limited")
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = _summary(tmp_path, "limited")
-    assert s["stopped"] == "time_limit" and 3.0 <= s["train_s"] < 30.0 and s["complete"]
+    # the limit counts the run from its set-up to its final checkpoint, and holds to 5%
+    assert s["stopped"] == "time_limit" and 0.8 * 3.0 <= s["run_s"] <= 1.05 * 3.0 and s["complete"]
+    assert s["train_s"] <= s["run_s"] and s["time_limit"] == 3.0
     assert s["exact_reference"] == "ok" and s["exact_value"] is not None
     data = load_checkpoint(s["checkpoint"])
     _, game = build_model(["game.N=12", "game.lam_a=0.5"])

@@ -315,7 +315,7 @@ class TrainingRun:
         self.t0, self.figure_s = time.perf_counter(), 0.0  # the loop's start; seconds spent on images
         # the time limit's end; the seconds an evaluation and a checkpoint took, last time
         self.deadline = math.inf if loop.time_limit is None else self.started + loop.time_limit
-        self.eval_s = self.save_s = 0.0
+        self.eval_s = self.save_s = self.update_s = 0.0
         self.signal: int | None = None
         self.log = job_log()
 
@@ -371,15 +371,19 @@ class TrainingRun:
             postfix["nash_conv"] = f"{p['exact/nash_conv']:.4g}" + ("" if rel is None else f" ({100 * rel:.3g}%)")
         self.mon.advance(steps, **postfix)
 
-    def save(self, value: float | None = None, judged: bool = False) -> tuple[np.ndarray, np.ndarray, float | None]:
-        """Checkpoint the current pair (with its exact value, computed unless ``judged``); returns it.
+    def save(self, judged: tuple | None = None) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """Checkpoint the current pair with its exact value; returns it. ``judged``: the pair as
+        the last evaluation judged it, ``(game, x, y, value)``, so that nothing is computed again.
         A symmetric pair of identical links is stored on the quotient, as ``solver=exact`` stores
         it: its representatives' rows, not the product space's (``dosrl.evaluate`` reads both)."""
         t = time.perf_counter()
-        x, y = self.learner.policy()
-        game, xs, ys = reduce_pair(self.game, x, y)
-        if not judged:
+        if judged is None:
+            x, y = self.learner.policy()
+            game, xs, ys = reduce_pair(self.game, x, y)
             value = _pair_value(game, xs, ys)
+        else:
+            game, xs, ys, value = judged
+            x, y = xs, ys
         st = self.learner.state_dict()
         if not self.loop.checkpoint_buffer:
             st.pop("buffer", None)
@@ -402,6 +406,13 @@ class TrainingRun:
     def fits(self, seconds: float) -> bool:
         """Whether work of ``seconds`` still ends, with the run's end after it, within the time limit."""
         return time.perf_counter() + seconds + self.reserve < self.deadline
+
+    def update(self) -> None:
+        """One learner update, timed: the longest so far (a refresh's) is what the next may take."""
+        t = time.perf_counter()
+        self.learner.deadline = self.deadline - self.reserve
+        self.learner.update()
+        self.update_s = max(self.update_s, time.perf_counter() - t)
 
     def _on_signal(self, signum, frame) -> None:
         """SIGINT or SIGTERM: stop at the next step boundary; a second signal acts as usual."""
@@ -450,11 +461,10 @@ class TrainingRun:
                 if self.signal is not None:
                     self.stopped = "signal"
                     break
-                if not self.fits(0.0):
+                if not self.fits(self.update_s):
                     self.stopped = "time_limit"
                     break
-                learner.deadline = self.deadline - self.reserve
-                learner.update()
+                self.update()
                 now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
                 if (by_steps or now >= next_t) and self.fits(self.eval_s):
                     self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
@@ -471,7 +481,8 @@ class TrainingRun:
         learner.deadline = math.inf
         self.train_s = time.perf_counter() - t0
         if self.stopped == "signal":  # no new exact judgement: the run so far, written at once
-            x, y, value = self.save(value=(self.last_point or {}).get("exact/value"), judged=True)
+            x, y = learner.policy()
+            x, y, value = self.save(judged=(*reduce_pair(self.game, x, y), (self.last_point or {}).get("exact/value")))
             self.mon.close()
             return self.summary(x, y, value)
         if self.last_point is not None and self.last_point["env_steps"] == learner.env_steps != self.last_logged:
@@ -482,7 +493,7 @@ class TrainingRun:
         elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
             self.figures(*learner.policy(), learner.env_steps)
         final = self.last_judgement()
-        x, y, value = self.save(value=final[4]["value"], judged=True) if final is not None else self.save()
+        x, y, value = self.save(judged=None if final is None else (*final[1:4], final[4]["value"]))
         self.mon.hparams(self.hparams(), self.metrics())
         self.mon.close()
         self.run_s = time.perf_counter() - self.started
