@@ -54,5 +54,5 @@ def test_wheel_runs_from_another_directory(tmp_path):
     proc = run("--help", cmd=(str(site / "bin" / "dosrl"),))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.startswith("dosrl:") and "__main__" not in proc.stdout
-    for words in ("== Config groups ==", "game.lam_a", "solver.time_limit"):
+    for words in ("== Config groups", "solver=adp", "game.lam_a", "solver.time_limit"):
         assert words in proc.stdout

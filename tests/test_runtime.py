@@ -34,6 +34,7 @@ BAD_TOP_LEVEL = [
     ("post_eval={T: -3}", "post_eval.T"),
     ("post_eval={method: magic}", "post_eval.method"),
     ("post_eval={out: x.json}", "post_eval.out"),
+    ("checkpoint_name=tb", "checkpoint_name"),
 ]
 
 
@@ -59,6 +60,8 @@ def test_every_value_of_a_sweep_over_a_top_level_key_is_checked(capsys):
     assert code == 2 and "seed = 'abc'" in err
     code, err = _refusal(["-m", "threads=1,2,zero"], capsys, config="evaluate")
     assert code == 2 and "threads = 'zero'" in err
+    code, err = _refusal(["-m", "+experiment=paper_sweep", "post_eval.T=1000,1.5"], capsys)
+    assert code == 2 and "post_eval.T = 1.5" in err
 
 
 def test_cuda_is_refused_where_torch_sees_none(capsys):
@@ -142,6 +145,13 @@ def test_a_signal_stops_a_learner_with_its_checkpoint_and_summary(tmp_path, sign
 
     data = load_checkpoint(run / "policy.pt")
     assert data["solver"] == "nash_q" and data["controller"].shape == (12, 2)
+    # the stored value is the stored pair's own, exactly (not an earlier evaluation's)
+    from dosrl.config import build_model
+    from dosrl.evaluate import evaluate_pair
+
+    game = build_model(["game.N=12"])[1]
+    value = evaluate_pair(game, data["controller"].numpy(), data["attacker"].numpy()).value
+    assert data["value"] == pytest.approx(value, rel=1e-12) == s["value"]
     log = (run / "dosrl.log").read_text()
     assert f"stopped by {signal.Signals(signum).name}" in log
 

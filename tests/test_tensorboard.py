@@ -23,11 +23,11 @@ QUICK = ["solver=nash_q", "solver.algorithm=online", "solver.batch=20000", "solv
 def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp_path):
     # eval_every (env steps) far beyond the run, and an update of 20,000 env steps takes longer than
     # eval_every_s = 1 ms: every update is followed by a point that wall time brings
-    proc = run_dosrl(tmp_path, *QUICK, *GAME, "solver.steps=160000", "solver.eval_every=1e12",
+    proc = run_dosrl(tmp_path, *QUICK, *GAME, "solver.steps=2000000", "solver.eval_every=1e12",
                      "solver.eval_every_s=0.001", "solver.progress=false")
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert [h["env_steps"] for h in summary["history"]] == [160_000]  # the steps' schedule: only the final
+    assert [h["env_steps"] for h in summary["history"]] == [2_000_000]  # the steps' schedule: only the final
     acc = EventAccumulator(str(tmp_path / "run" / "tb" / "nash_q"),
                            size_guidance={"scalars": 0, "images": 0, "tensors": 0}).Reload()
     tags = acc.Tags()
@@ -37,7 +37,10 @@ def test_a_short_run_writes_points_by_wall_time_images_reference_and_hparams(tmp
 
     points = acc.Scalars("exact/nash_conv")
     steps = [p.step for p in points]
-    assert steps == [20_000 * k for k in range(1, 9)]
+    # a point after the first update, the final one, and wall-time points between, spaced so that
+    # evaluations take at most EVAL_SHARE of the run (docs/training.md, "Budgets")
+    assert steps[0] == 20_000 and steps[-1] == 2_000_000 and len(steps) >= 3
+    assert steps == sorted(set(steps)) and all(s % 20_000 == 0 for s in steps)
     # images at evaluations (the first and the final always; the others as far as drawing them
     # takes at most a tenth of the run), of the size of TensorBoard's card (about 640 x 400)
     images = acc.Images("policy/acting_probability")
@@ -91,8 +94,9 @@ def test_the_bar_moves_between_evaluations_and_eval_every_s_is_checked(tmp_path,
     assert len(extra["history"]) == 1
     times, steps = [m[0] for m in moves[:-1]], [m[1] for m in moves[:-1]]  # the last: the final evaluation's
     assert len(times) >= extra["train_s"] / 2.0 - 1 and max(b - a for a, b in itertools.pairwise(times)) <= 2.0
-    assert steps == sorted(steps) and steps[0] > 0
-    assert "nash_conv" not in moves[0][2] and "%)" in moves[-1][2]["nash_conv"]  # NashConv once evaluated
+    # a time-limited run judges its initial pair first (TensorBoard's point at step 0; docs/training.md)
+    assert steps[0] == 0 and "%)" in moves[0][2]["nash_conv"] and steps == sorted(steps) and steps[1] > 0
+    assert "%)" in moves[-1][2]["nash_conv"]
 
     for bad in (0, -1.0):
         cfg = compose([*QUICK, *GAME, f"solver.eval_every_s={bad}"])

@@ -42,7 +42,7 @@ eval_every: 1000000     # env steps between exact NashConv evaluations
 eval_every_s: 5         # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 10000000
 checkpoint_buffer: false  # true: checkpoints also hold the replay buffer (~256 MB at the default buffer_size), which an exact resume needs
-time_limit: 160         # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
+time_limit: 160         # seconds of the run, set-up to final checkpoint (docs/training.md), then stop cleanly (stopped: time_limit); null: none
 monitor_exact: true     # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)
 resume: null            # path of a minimax_dqn checkpoint to continue (same game and settings; steps may grow)
 progress: true

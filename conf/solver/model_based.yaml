@@ -17,7 +17,7 @@ seed: 0
 eval_every: 50000         # env steps between exact NashConv evaluations (TensorBoard, summary history)
 eval_every_s: 5           # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 500000
-time_limit: null          # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
+time_limit: null          # seconds of the run, set-up to final checkpoint (docs/training.md), then stop cleanly (stopped: time_limit); null: none
 monitor_exact: true       # judge the learned pair by the exact solver at every eval
 resume: null              # path of a model_based checkpoint to continue (same game and settings; steps may grow)
 progress: true

@@ -15,7 +15,7 @@ seed: 0
 eval_every: 10000000      # env steps between exact NashConv evaluations (TensorBoard)
 eval_every_s: 5           # seconds between evaluations too, whatever the steps (> 0; TensorBoard)
 checkpoint_every: 100000000
-time_limit: null          # seconds of training, then stop cleanly (checkpoint, summary: stopped: time_limit); null: none
+time_limit: null          # seconds of the run, set-up to final checkpoint (docs/training.md), then stop cleanly (stopped: time_limit); null: none
 monitor_exact: true       # judge the learned pair by the exact solver at every eval (TensorBoard, summary history)
 resume: null              # path of a nash_q checkpoint to continue (same game and settings; steps may grow)
 progress: true

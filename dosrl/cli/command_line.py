@@ -316,13 +316,20 @@ def _check_top_level(cfg: DictConfig, parsed: list, parser) -> None:
     try:
         check_top_level(cfg)
         for _, o in parsed:
-            if o.key_or_group in TOP_LEVEL and o.is_sweep_override():
+            key = o.key_or_group
+            if key.split(".", 1)[0] in TOP_LEVEL and o.is_sweep_override():  # post_eval.T=1000,1.5 too
                 try:
                     values = list(o.sweep_string_iterator())
                 except HydraException:  # interval(): not a list of values to check here
                     continue
                 for v in values:
-                    check_value(o.key_or_group, parser.parse_override(f"{o.key_or_group}={v}").value())
+                    value = parser.parse_override(f"{key}={v}").value()
+                    if "." in key:  # a key below one of them: that key set in a copy of the config
+                        job = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
+                        OmegaConf.update(job, key, value, force_add=True)
+                        check_top_level(job)
+                    else:
+                        check_value(key, value)
     except ConfigError as exc:
         raise _Refused(str(exc)) from None
 

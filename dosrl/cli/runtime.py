@@ -26,7 +26,7 @@ MAX_THREADS = 1024
 SEED_MAX = 2**63 - 1  # torch.Generator.manual_seed takes a 64-bit seed
 # the run directory's own files, which a checkpoint of that name would overwrite
 RUN_FILES = ("summary.json", "eval.json", "policy.npz", "dosrl.log", "dosrl.evaluate.log", "network.png",
-             "levels.png")
+             "levels.png", "tb")
 # post_eval: the eval.* keys it reads, and those it does not (they belong to dosrl-evaluate)
 EVAL_ENVS = ("scheduling", "closed_loop")
 EVAL_METHODS = ("auto", "importance", "fused", "kernel")

@@ -18,7 +18,7 @@ from .. import checks
 from ..checkpoint import save_checkpoint
 from ..errors import ConfigError
 from ..game_protocol import Game
-from ..network_quotient import quotient, reduce_pair
+from ..network_quotient import quotient
 from ..solvers.exact import Solution, solve, solve_finite
 from .hydra_config import (
     CONF_DIR,
@@ -84,17 +84,40 @@ def solve_command(cfg: DictConfig) -> dict:
                         controller=sol.controller, attacker=sol.attacker, value=sol.value, objective=game.objective,
                         config=resolved_config(cfg), overrides=task_overrides())
     else:
-        from .training import train
+        from .training import StopSignals
 
-        sol, extra = train(cfg, game, out, solver)  # checkpoints as it goes, with its training state
-        if extra["stopped"] == "signal":
-            write_outputs(out, interrupted_summary(cfg, game, solver, ckpt, extra, fingerprint))
-            raise Interrupted(signal.Signals[extra["signal"]].value)
-        # a symmetric pair of identical links is judged and written on the quotient, as solver=exact's
-        game, sol.controller, sol.attacker, judged = (extra.pop("_judged") if "_judged" in extra
-                                                      else (*reduce_pair(game, sol.controller, sol.attacker), None))
-        extra["_policy_summary"] = judged
+        with StopSignals().caught() as stop:  # SIGINT, SIGTERM: stop at a step boundary, write what there is
+            return learner_job(cfg, game, solver, out, ckpt, fingerprint, post_eval, stop)
+    return finish(cfg, game, solver, sol, extra, out, ckpt, fingerprint, post_eval)
+
+
+def learner_job(cfg, game: Game, solver: str, out, ckpt, fingerprint: str, post_eval, stop) -> dict:
+    """A learner's run (:func:`~dosrl.cli.training.train`) and its summary, under caught signals:
+    one that came before ``post_eval`` ends the job there with :func:`interrupted_summary`."""
+    from .training import train
+
+    sol, extra = train(cfg, game, out, solver, stop)  # checkpoints as it goes, with its training state
+    _stop_if_signalled(stop, cfg, game, solver, sol, ckpt, extra, fingerprint, out)
+    # the pair as its checkpoint holds it: a symmetric pair of identical links on the quotient
+    return finish(cfg, extra.pop("_game"), solver, sol, extra, out, ckpt, fingerprint, post_eval, stop)
+
+
+def _stop_if_signalled(stop, cfg, game, solver, sol, ckpt, extra, fingerprint, out) -> None:
+    """Where a signal came: the interrupted summary written, and the job ended (exit 128 + signum)."""
+    if stop is None or stop.signum is None:
+        return
+    extra["signal"], extra["stopped"] = signal.Signals(stop.signum).name, "signal"
+    write_outputs(out, interrupted_summary(cfg, game, solver, sol, ckpt, extra, fingerprint))
+    raise Interrupted(stop.signum)
+
+
+def finish(cfg, game: Game, solver: str, sol: Solution, extra: dict, out, ckpt, fingerprint: str, post_eval,
+           stop=None) -> dict:
+    """The run's summary (the pair judged exactly), ``post_eval``, its files and its report; a
+    learner's job caught signal ends it before ``post_eval`` (``stop``)."""
+    kind = kind_of(game)
     summary = make_summary(cfg, game, solver, sol.controller, sol.attacker, sol.solve_s, ckpt, extra)
+    _stop_if_signalled(stop, cfg, game, solver, sol, ckpt, extra, fingerprint, out)
     if post_eval:  # score the saved policy by Monte Carlo, as python -m dosrl.evaluate would
         if sol.controller.ndim == 3:
             raise ConfigError("post_eval scores stationary policies by Monte Carlo; a finite-horizon solution is "
@@ -114,13 +137,15 @@ def solve_command(cfg: DictConfig) -> dict:
     return {k: v for k, v in summary.items() if not k.startswith("_") and k not in ("policy", "history")}
 
 
-def interrupted_summary(cfg: DictConfig, game: Game, solver: str, ckpt, extra: dict, fingerprint: str) -> dict:
-    """``summary.json`` of a learner stopped by a signal: the training figures so far and the last
-    evaluation's exact ones (``null`` where none was made), ``stopped: signal``, ``complete: false``."""
+def interrupted_summary(cfg: DictConfig, game: Game, solver: str, sol: Solution, ckpt, extra: dict,
+                        fingerprint: str) -> dict:
+    """``summary.json`` of a learner stopped by a signal: the training figures so far, the exact
+    value of the checkpoint's pair, and the last evaluation's NashConv with the env steps it was
+    judged at (``null`` before the first), ``stopped: signal``, ``complete: false``."""
     last = extra.get("_last_point") or {}
     return {"solver": solver, "objective": game.objective, "stopped": "signal", "signal": extra["signal"],
             "complete": False, "config_hash": fingerprint, "checkpoint": str(ckpt), "seed": int(cfg.seed),
-            "value": last.get("exact/value"), "nash_conv": last.get("exact/nash_conv"),
+            "value": sol.value, "nash_conv": last.get("exact/nash_conv"),
             "nash_conv_percent": last.get("exact/nash_conv_percent"), "judged_at_env_steps": last.get("env_steps"),
             "solve_s": extra["train_s"], **{k: v for k, v in extra.items() if not k.startswith("_")}}
 

@@ -41,7 +41,7 @@ from .hydra_config import job_log, plain, resolved_config, task_overrides
 from .kinds import kind_of
 from .monitor import Monitor
 
-__all__ = ["LEARNERS", "LoopSettings", "TrainingRun", "train", "load_resume_state"]
+__all__ = ["LEARNERS", "LoopSettings", "TrainingRun", "StopSignals", "train", "load_resume_state"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,6 +255,7 @@ def _next_multiple(steps: int, every: int) -> int:
 
 BAR_EVERY_S = 1.0  # the progress bar moves at least this often, evaluated or not
 EVAL_SHARE = 0.2  # the most of a run's time that wall-time evaluations may take
+RESERVE_FACTOR, RESERVE_SHARE = 1.5, 0.02  # the time limit's margin for the run's end (TrainingRun.reserve)
 FIGURE_SHARE = 0.1  # the most of a run's time that TensorBoard's images may take
 
 
@@ -271,7 +272,7 @@ class TrainingRun:
     point writes its images too, as long as they take at most ``FIGURE_SHARE`` of the run.
     """
 
-    def __init__(self, cfg, game: Game, out_dir: Path, solver: str):
+    def __init__(self, cfg, game: Game, out_dir: Path, solver: str, stop: StopSignals | None = None):
         self.started = time.perf_counter()  # solver.time_limit counts from here (set-up included)
         self.game, self.solver = game, solver
         self.spec = spec = LEARNERS[solver]
@@ -283,8 +284,6 @@ class TrainingRun:
         self.settings = settings = spec.settings.from_config(
             scfg, **spec.objective(scfg, game), steps=UNBOUNDED_STEPS if self.unbounded else None)
         device = str(cfg.get("device", "cpu"))
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"device = {device!r} but no CUDA device is available (use device=cpu)")
         state = load_resume_state(loop.resume, game, solver, settings, resolved_config(cfg)) if loop.resume else None
 
         self.learner: Learner = spec.build(SchedulingGameEnv(game, device=device, seed=int(cfg.seed) + 1),
@@ -315,8 +314,8 @@ class TrainingRun:
         self.t0, self.figure_s = time.perf_counter(), 0.0  # the loop's start; seconds spent on images
         # the time limit's end; the seconds an evaluation and a checkpoint took, last time
         self.deadline = math.inf if loop.time_limit is None else self.started + loop.time_limit
-        self.eval_s = self.save_s = self.update_s = 0.0
-        self.signal: int | None = None
+        self.eval_s = self.save_s = self.figure_last_s = 0.0
+        self.stop = stop if stop is not None else StopSignals()
         self.log = job_log()
 
     # ---------------------------------------------------------------------------------------
@@ -349,6 +348,11 @@ class TrainingRun:
             self.history.append(point)
             self.last_logged = steps
         self.last_point = point
+        self.log.info("env steps %d, %.3g steps/s, %s", steps,
+                      (steps - self.start["env_steps"]) / max(time.perf_counter() - self.t0, 1e-9),
+                      ", ".join(f"{k} {point[k]:.6g}" for k in ("exact/nash_conv", "exact/nash_conv_percent",
+                                                              "exact/value") if point.get(k) is not None)
+                      or "not judged")
         scalars = {k: (np.nan if v is None else v) for k, v in point.items() if k != "env_steps"}
         if "exact/value" in point and self.reference.value is not None:
             scalars["exact/value_reference"] = self.reference.value
@@ -360,7 +364,8 @@ class TrainingRun:
         now = time.perf_counter()
         if final or self.last_figure is None or self.figure_s <= FIGURE_SHARE * (now - self.t0):
             self.figures(x, y, steps)
-            self.figure_s += time.perf_counter() - now
+            self.figure_last_s = time.perf_counter() - now
+            self.figure_s += self.figure_last_s
 
     def advance_bar(self, steps: int) -> None:
         """Move the bar, with the latest evaluation's exact NashConv (absolute and relative)."""
@@ -371,19 +376,17 @@ class TrainingRun:
             postfix["nash_conv"] = f"{p['exact/nash_conv']:.4g}" + ("" if rel is None else f" ({100 * rel:.3g}%)")
         self.mon.advance(steps, **postfix)
 
-    def save(self, judged: tuple | None = None) -> tuple[np.ndarray, np.ndarray, float | None]:
-        """Checkpoint the current pair with its exact value; returns it. ``judged``: the pair as
-        the last evaluation judged it, ``(game, x, y, value)``, so that nothing is computed again.
-        A symmetric pair of identical links is stored on the quotient, as ``solver=exact`` stores
-        it: its representatives' rows, not the product space's (``dosrl.evaluate`` reads both)."""
+    def save(self, judged: tuple | None = None) -> tuple:
+        """Checkpoint the current pair with its exact value; returns ``(game, x, y, value)``, the
+        pair on the game it is judged on. ``judged``: that tuple as the last evaluation made it,
+        for the pair the run ends with, so that nothing is computed again. A symmetric pair of
+        identical links is on the quotient, stored as ``solver=exact`` stores it: its
+        representatives' rows, not the product space's (``dosrl.evaluate`` reads both)."""
         t = time.perf_counter()
         if judged is None:
-            x, y = self.learner.policy()
-            game, xs, ys = reduce_pair(self.game, x, y)
-            value = _pair_value(game, xs, ys)
-        else:
-            game, xs, ys, value = judged
-            x, y = xs, ys
+            game, xs, ys = reduce_pair(self.game, *self.learner.policy())
+            judged = (game, xs, ys, _pair_value(game, xs, ys))
+        game, xs, ys, value = judged
         st = self.learner.state_dict()
         if not self.loop.checkpoint_buffer:
             st.pop("buffer", None)
@@ -393,55 +396,41 @@ class TrainingRun:
                         config=self.config, overrides=self.overrides,
                         state={"learner": st, "history": self.history})
         self.save_s = time.perf_counter() - t
-        return x, y, value
+        self.saved = judged
+        return judged
 
     # -- the time limit and signals ---------------------------------------------------------------
 
     @property
     def reserve(self) -> float:
-        """The seconds the run's end needs before the time limit: the final evaluation and the
-        final checkpoint, as long as they took last time."""
-        return self.eval_s + self.save_s
+        """The seconds the run's end needs before the time limit: the final evaluation (its images
+        always drawn) and the final checkpoint, as long as they took last time, with a margin for a
+        busier machine (``RESERVE_FACTOR``) and for closing TensorBoard's files (``RESERVE_SHARE`` of
+        the limit)."""
+        limit = self.loop.time_limit or 0.0
+        return RESERVE_FACTOR * (self.eval_s + self.figure_last_s + self.save_s) + RESERVE_SHARE * limit
+
+    @property
+    def signum(self) -> int | None:
+        """The signal that stops the run, if one came."""
+        return self.stop.signum
 
     def fits(self, seconds: float) -> bool:
         """Whether work of ``seconds`` still ends, with the run's end after it, within the time limit."""
         return time.perf_counter() + seconds + self.reserve < self.deadline
 
     def update(self) -> None:
-        """One learner update, timed: the longest so far (a refresh's) is what the next may take."""
-        t = time.perf_counter()
+        """One learner update, told the time left: a long refresh in it stops there. (An update's
+        own length is not reserved: the longest is often a one-off, such as variance-reduced
+        Nash-Q's first reference epoch, and reserving it stopped short runs a third early.)"""
         self.learner.deadline = self.deadline - self.reserve
         self.learner.update()
-        self.update_s = max(self.update_s, time.perf_counter() - t)
-
-    def _on_signal(self, signum, frame) -> None:
-        """SIGINT or SIGTERM: stop at the next step boundary; a second signal acts as usual."""
-        self.signal = signum
-        signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM else signal.default_int_handler)
-
-    @contextlib.contextmanager
-    def signals(self):
-        """SIGINT and SIGTERM handled by :meth:`_on_signal` while the loop runs (main thread only)."""
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        saved = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for s, h in saved.items():
-                signal.signal(s, h)
 
     def evaluate(self, by_steps: bool) -> None:
         """One evaluation (:meth:`log_point`), timed; the time it took sets the reserve."""
-        t = time.perf_counter()
+        t, figures = time.perf_counter(), self.figure_s
         self.log_point(record=by_steps)
-        self.eval_s = time.perf_counter() - t
-        p = self.last_point or {}
-        self.log.info("env steps %d, %.3g steps/s, %s", self.learner.env_steps,
-                      (self.learner.env_steps - self.start["env_steps"]) / max(time.perf_counter() - self.t0, 1e-9),
-                      ", ".join(f"{k} {p[k]:.6g}" for k in ("exact/nash_conv", "exact/nash_conv_percent",
-                                                          "exact/value") if p.get(k) is not None) or "not judged")
+        self.eval_s = time.perf_counter() - t - (self.figure_s - figures)  # the judgement's share alone
 
     def run(self) -> tuple[Solution, dict]:
         """The loop: update, evaluate and checkpoint on their schedules, to the step budget, the
@@ -455,36 +444,39 @@ class TrainingRun:
         next ones out."""
         learner, loop = self.learner, self.loop
         self.t0 = t0 = time.perf_counter()
-        next_t = t0 + loop.eval_every_s
-        with self.signals():
-            while learner.env_steps < self.settings.steps:
-                if self.signal is not None:
-                    self.stopped = "signal"
-                    break
-                if not self.fits(self.update_s):
-                    self.stopped = "time_limit"
-                    break
-                self.update()
-                now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
-                if (by_steps or now >= next_t) and self.fits(self.eval_s):
-                    self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
-                    self.evaluate(by_steps)
-                    next_t = time.perf_counter() + max(loop.eval_every_s, self.eval_s * (1 - EVAL_SHARE) / EVAL_SHARE)
-                elif by_steps:  # it would cross the time limit: the final point follows instead
-                    self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
-                elif now - self.mon.bar_t >= BAR_EVERY_S:
-                    self.advance_bar(learner.env_steps)
-                if learner.env_steps >= self.next_ckpt:
-                    self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
-                    if self.fits(self.save_s):
-                        self.save()
+        if loop.time_limit is not None and self.reference is not None:
+            # a first point (TensorBoard's only) measures what the run's end will need before the
+            # limit, which a run shorter than its first interval would otherwise not know
+            self.evaluate(by_steps=False)
+        next_t = time.perf_counter() + loop.eval_every_s
+        while learner.env_steps < self.settings.steps:
+            if self.signum is not None:
+                self.stopped = "signal"
+                break
+            if not self.fits(0.0):
+                self.stopped = "time_limit"
+                break
+            self.update()
+            now, by_steps = time.perf_counter(), learner.env_steps >= self.next_eval
+            if (by_steps or now >= next_t) and self.fits(self.eval_s):
+                self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
+                self.evaluate(by_steps)
+                next_t = time.perf_counter() + max(loop.eval_every_s, self.eval_s * (1 - EVAL_SHARE) / EVAL_SHARE)
+            elif by_steps:  # it would cross the time limit: the final point follows instead
+                self.next_eval = _next_multiple(learner.env_steps, loop.eval_every)
+            elif now - self.mon.bar_t >= BAR_EVERY_S:
+                self.advance_bar(learner.env_steps)
+            if learner.env_steps >= self.next_ckpt:
+                self.next_ckpt = _next_multiple(learner.env_steps, loop.checkpoint_every)
+                if self.fits(self.save_s):
+                    self.save()
         learner.deadline = math.inf
         self.train_s = time.perf_counter() - t0
-        if self.stopped == "signal":  # no new exact judgement: the run so far, written at once
-            x, y = learner.policy()
-            x, y, value = self.save(judged=(*reduce_pair(self.game, x, y), (self.last_point or {}).get("exact/value")))
+        if self.signum is not None:  # no final evaluation: the run so far, written at once
+            self.stopped = "signal"
+            self.save()
             self.mon.close()
-            return self.summary(x, y, value)
+            return self.summary()
         if self.last_point is not None and self.last_point["env_steps"] == learner.env_steps != self.last_logged:
             self.history.append(self.last_point)  # the run stopped right after a wall-time point: it is the final
             self.last_logged = learner.env_steps
@@ -493,12 +485,10 @@ class TrainingRun:
         elif self.last_figure != learner.env_steps:  # the run stopped right after a logged point: its figures too
             self.figures(*learner.policy(), learner.env_steps)
         final = self.last_judgement()
-        x, y, value = self.save(judged=None if final is None else (*final[1:4], final[4]["value"]))
+        self.save(judged=None if final is None else (*final[1:4], final[4]["value"]))
         self.mon.hparams(self.hparams(), self.metrics())
         self.mon.close()
-        self.run_s = time.perf_counter() - self.started
-        self.log.info("stopped by %s after %.3g s (%d env steps)", self.stopped, self.run_s, learner.env_steps)
-        return self.summary(x, y, value)
+        return self.summary()
 
     def last_judgement(self) -> tuple | None:
         """The exact judgement of the pair the run ends with, if the monitor made it at the last step."""
@@ -526,9 +516,11 @@ class TrainingRun:
         return {k: float(p[k]) for k in ("exact/nash_conv", "exact/nash_conv_relative", "exact/nash_conv_percent")
                 if p.get(k) is not None and np.isfinite(p[k])}
 
-    def summary(self, x: np.ndarray, y: np.ndarray, value: float | None) -> tuple[Solution, dict]:
-        """The learned pair and the summary fields every learner reports."""
+    def summary(self) -> tuple[Solution, dict]:
+        """The learned pair (as the last checkpoint holds it: on the game it is judged on, which
+        ``extra["_game"]`` names) and the summary fields every learner reports."""
         learner, reference, train_s = self.learner, self.reference, self.train_s
+        game, x, y, value = self.saved
         sol = Solution(objective=self.game.objective, value=value, controller=x, attacker=y, solve_s=train_s)
         final = self.last_judgement()
         extra = {
@@ -544,18 +536,46 @@ class TrainingRun:
             **self.spec.report(learner, self.settings, train_s, self.start),
             "history": self.history,
         }
-        if self.signal is not None:
-            extra["signal"] = signal.Signals(self.signal).name
+        if self.signum is not None:
+            extra["signal"] = signal.Signals(self.signum).name
             extra["_last_point"] = self.last_point  # the latest evaluation, wall-time points included
+        extra["_game"] = game
         if final is not None:  # the summary's exact judgement is this one (the pair has not moved since)
-            extra["_judged"] = final[1:]
+            extra["_policy_summary"] = final[4]
         return sol, extra
 
 
 _NOT_HPARAMS = {"solver.resume", "solver.progress", "solver.monitor_exact"}
 
 
-def train(cfg, game: Game, out_dir: Path, solver: str) -> tuple[Solution, dict]:
+def train(cfg, game: Game, out_dir: Path, solver: str, stop: StopSignals | None = None) -> tuple[Solution, dict]:
     """Train ``solver`` on ``game`` (seen only through its environment); checkpoint and return
-    the learned pair with the summary fields every learner reports (:class:`TrainingRun`)."""
-    return TrainingRun(cfg, game, out_dir, solver).run()
+    the learned pair with the summary fields every learner reports (:class:`TrainingRun`); a
+    signal that ``stop`` caught ends the run at the next step boundary."""
+    return TrainingRun(cfg, game, out_dir, solver, stop).run()
+
+
+class StopSignals:
+    """SIGINT and SIGTERM caught while a learner's job runs (:meth:`caught`): the first is kept
+    (:attr:`signum`) and the job stops at its next step boundary, writing what it has; a second
+    acts as usual (SIGINT raises KeyboardInterrupt, SIGTERM ends the process)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+
+    def _on_signal(self, signum, frame) -> None:
+        self.signum = signum
+        signal.signal(signum, signal.SIG_DFL if signum == signal.SIGTERM else signal.default_int_handler)
+
+    @contextlib.contextmanager
+    def caught(self):
+        """Handle both signals within the block (in the main thread only, where Python allows it)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        saved = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield self
+        finally:
+            for s, h in saved.items():
+                signal.signal(s, h)
