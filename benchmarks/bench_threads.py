@@ -26,11 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-try:
-    from benchmarks._results import RESULTS, write_json
-except ImportError:  # run as a file: python benchmarks/bench_threads.py
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from benchmarks._results import RESULTS, write_json
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a file: python benchmarks/bench_threads.py
+from benchmarks._results import RESULTS, write_json  # noqa: E402
 
 COMMAND = [sys.executable, "-m", "dosrl", "solver=nash_q", "game.lam_a=0.5", "solver.progress=false"]
 BUSY = "while True: pass"

@@ -257,3 +257,30 @@ def test_a_symmetric_network_pair_is_judged_on_the_quotient_exactly():
     assert same is product and np.array_equal(xs, x2)
     # symmetry=off is kept: the product space is what the user asked for
     assert reduce_pair(game, x, y)[0] is game
+
+
+def test_a_symmetric_learned_pair_is_checkpointed_on_the_quotient(tmp_path):
+    """A learner on identical links: its checkpoint holds the representatives' rows (small, as the
+    exact solver's), their value is the pair's own on the quotient, and the summary judges it there."""
+    from dosrl.checkpoint import load_checkpoint
+    from dosrl.cli import training
+    from dosrl.cli.hydra_config import build, compose
+    from dosrl.evaluate import evaluate_pair
+    from dosrl.network_quotient import QuotientNetworkGame, quotient
+
+    scalar = "{A: [[1.1]], B: [[1.0]], C: [[1.0]], Q: [[1.0]], R: [[0.5]], W: [[1.0]], U: [[0.1]]}"
+    cfg = compose(["game=network", f"game.plants=[{scalar},{scalar},{scalar}]", "game.N=6", "game.lam_a=0.5",
+                   "game.c_s=20", "game.c_a=15", "solver=minimax_dqn", "solver.steps=300000",
+                   "solver.solve_every=100000", "solver.time_limit=null", "solver.progress=false"])
+    _, game = build(cfg, warn=False)
+    sol, extra = training.train(cfg, game, tmp_path, "minimax_dqn")
+    q = quotient(game)
+    assert isinstance(extra["_game"], QuotientNetworkGame) and isinstance(q, QuotientNetworkGame)
+    data = load_checkpoint(tmp_path / "policy.pt")
+    assert data["controller"].shape == (q.n_states, q.n_controller) and q.n_states < game.n_states
+    assert data["signature"] == q.signature()
+    x, y = data["controller"].numpy(), data["attacker"].numpy()
+    assert data["value"] == pytest.approx(evaluate_pair(q, x, y).value, rel=1e-12) == sol.value
+    # the same pair over the product states, judged there: the same value
+    assert evaluate_pair(game, q.expand(x, "controller"), q.expand(y, "attacker")).value == pytest.approx(
+        sol.value, rel=1e-9)

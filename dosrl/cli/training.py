@@ -540,6 +540,7 @@ class TrainingRun:
             extra["signal"] = signal.Signals(self.signum).name
             extra["_last_point"] = self.last_point  # the latest evaluation, wall-time points included
         extra["_game"] = game
+        self.log.info("stopped by %s after %.3g s (%d env steps)", self.stopped, extra["run_s"], learner.env_steps)
         if final is not None:  # the summary's exact judgement is this one (the pair has not moved since)
             extra["_policy_summary"] = final[4]
         return sol, extra
