@@ -24,19 +24,45 @@ from .stochastic_game import howard
 
 __all__ = ["chain_values", "stationary_distribution", "mdp_policy_iteration"]
 
-# With eta = 1 and q_{N-1} = 0 the last state is absorbing and U is singular; the gain is then
-# the limit of the normalised discounted value, which this eta reaches to ~1e-12 relative.
+# With eta = 1 and q_{N-1} = 0 the last state is absorbing and U is singular; where state 0 does
+# not reach it either (two recurrent classes) the gain from 0 is the limit of the normalised
+# discounted value, which this eta reaches to ~1e-12 relative.
 _ABSORBING_ETA = 1.0 - 1e-12
 
 
 def chain_values(r: np.ndarray, q: np.ndarray, eta: float = 1.0) -> tuple[float, np.ndarray]:
-    """Normalised value ``W`` and relative values ``u`` (``u_0 = 0``) of the chain ``(r, q)``."""
+    """Normalised value ``W`` and relative values ``u`` (``u_0 = 0``) of the chain ``(r, q)``.
+
+    The renewal form above with the last state's ``1 / (1 - eta (1 - q_{N-1}))`` taken out: solved
+    as written, ``U^-1 r`` and ``U^-1 1`` are of that size where the last state is nearly absorbing
+    and ``u`` their difference, ~1e-3 absolute at ``q_{N-1} = 0``, a floor that stalled strategy
+    iteration (docs/model.md, "Strategy iteration's stall rule"). With ``U'`` the matrix ``U`` whose last row is
+    ``e_{N-1}``, ``U' [A_r, A_1, G] = [r, 1, e_{N-1}]`` (the first two zero in the last entry) and
+    ``l = 1 - eta + eta q_{N-1}``: ``W = (l A_r0 + r_{N-1} G_0) / (l A_10 + G_0)`` and ``u = A_r - W
+    A_1 + G (r_{N-1} A_10 - A_r0) / (l A_10 + G_0)``, the same algebra with no large numbers."""
+    N = r.shape[0]
+    ab = np.empty((2, N))
+    ab[0, 0] = 0.0
+    ab[0, 1:] = -eta * (1.0 - q[:-1])
+    ab[1, :] = 1.0
+    rhs = np.zeros((N, 3))
+    rhs[:-1, 0], rhs[:-1, 1], rhs[-1, 2] = r[:-1], 1.0, 1.0
+    A_r, A_1, G = solve_banded((0, 1), ab, rhs, check_finite=False).T
+    last = (1.0 - eta) + eta * q[-1]
+    den = last * A_1[0] + G[0]
+    if not den > 0.0:  # absorbing and not reached from 0: two recurrent classes
+        return _renewal_values(r, q, _ABSORBING_ETA)
+    W = (last * A_r[0] + r[-1] * G[0]) / den
+    u = A_r - W * A_1 + G * ((r[-1] * A_1[0] - A_r[0]) / den)
+    u[0] = 0.0
+    return float(W), u
+
+
+def _renewal_values(r: np.ndarray, q: np.ndarray, eta: float) -> tuple[float, np.ndarray]:
+    """The renewal-reward form of the module docstring (relative to state 0)."""
     N = r.shape[0]
     fail = 1.0 - q
     last = 1.0 - eta * fail[-1]
-    if last <= 0.0:
-        eta = _ABSORBING_ETA
-        last = 1.0 - eta * fail[-1]
     ab = np.empty((2, N))
     ab[0, 0] = 0.0
     ab[0, 1:] = -eta * fail[:-1]

@@ -29,6 +29,7 @@ action, as at ``N - 1`` in eq. prob_Q).
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -54,6 +55,7 @@ __all__ = [
     "best_response",
     "nash_conv",
     "strategy_iteration",
+    "STALL_FACTOR",
     "solve",
 ]
 
@@ -310,6 +312,10 @@ def nash_conv(game: TabularGame, x: np.ndarray, y: np.ndarray) -> dict:
             "controller_best_response": br_c}
 
 
+# strategy iteration past max_iter: a best residual within this factor of tol is returned (warned)
+STALL_FACTOR = 100.0
+
+
 def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Callable, shapley_games: Callable,
                        tol: float, max_iter: int, normwise: bool = False):
     """The equilibrium by strategy iteration, for any game given by its operators:
@@ -326,9 +332,15 @@ def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Ca
     evaluations exact to rounding (LU); ``normwise`` measures it against ``max |u| + |W| + 1``
     instead, the precision an iterative (GMRES) evaluation gives uniformly over the states.
     Returns ``(x, y, residual, iterations, method)``; the caller evaluates the final pair.
+
+    A run that ends its ``max_iter`` iterations above ``tol`` returns its best iterate (the
+    lowest residual, which it reports) with a warning where that is within :data:`STALL_FACTOR`
+    of ``tol``, a stall at rounding's floor rather than a wrong answer, and raises otherwise
+    (docs/model.md, "Strategy iteration's stall rule").
     """
     _, x, y = stage(shapley_games(None))
     a_c, method, best, stalls, residual = None, "pai", np.inf, 0, np.inf
+    kept = (np.inf, x, y, 0, method)  # the best iterate so far: (residual, x, y, iteration, method)
     for it in range(1, max_iter + 1):
         if method == "pai":
             W, u = evaluate(x, y)
@@ -339,11 +351,21 @@ def strategy_iteration(stage: Callable, evaluate: Callable, controller_reply: Ca
         residual = float(np.max(np.abs(val - (u + W)) / scale))
         if residual <= tol:
             return x, y, residual, it, method
+        if residual < kept[0]:
+            kept = (residual, x, y, it, method)
         if method == "pai":
             best, stalls = (residual, 0) if residual < 0.5 * best else (best, stalls + 1)
             if stalls >= 5:
                 method = "hoffman-karp"
-    raise RuntimeError(f"strategy iteration did not reach residual {tol} in {max_iter} iterations ({residual:.3g})")
+    residual, x, y, it, method = kept
+    if residual <= STALL_FACTOR * tol:
+        warnings.warn(f"strategy iteration stalled: its best residual {residual:.3g} (iteration {it} of "
+                      f"{max_iter}) is above tol = {tol:.3g}, within {STALL_FACTOR:g}x of it; that iterate is "
+                      "returned with its residual", RuntimeWarning, stacklevel=2)
+        return x, y, residual, it, method
+    raise RuntimeError(f"strategy iteration did not converge: its best residual in max_iter = {max_iter} "
+                       f"iterations is {residual:.3g}, more than {STALL_FACTOR:g}x tol = {tol:.3g} "
+                       "(raise max_iter or tol)")
 
 
 def solve(game: TabularGame, tol: float = 1e-11, max_iter: int = 500) -> GameSolution:
