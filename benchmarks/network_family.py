@@ -9,7 +9,8 @@ Per link ``k`` (one ``numpy.random.default_rng(seed)`` stream, links drawn in or
   ``B = [[1], [2]]``, ``C = [[1, 1]]`` (a fair coin), with ``a`` uniform in ``[0.9, 0.95 / sqrt(1 -
   lam_a)]``: its spectral radius ``max(a, 1)`` then keeps condition (20), ``lam_a > 1 - 1 /
   rho(A)^2``, with a margin (docs/networks.md);
-* ``c_s`` and ``c_a`` log-uniform in ``[500, 8000]`` (the default is 2000).
+* ``c_s`` and ``c_a`` log-uniform in ``costs``, ``[500, 8000]`` unless given (the default is 2000;
+  ``costs = (1, 10)`` makes the channel's cap bind: tests/test_robustness.py).
 
 ``Q``, ``R``, ``W``, ``U`` are identities of the plant's sizes. Run, it lists a draw:
 
@@ -26,8 +27,9 @@ import numpy as np
 __all__ = ["random_network", "random_links"]
 
 
-def random_links(K: int, seed: int) -> list[dict]:
-    """The ``K`` links of draw ``seed``: per link ``{"plant": system keys, "lam", "lam_a", "c_s", "c_a"}``."""
+def random_links(K: int, seed: int, costs: tuple[float, float] = (500.0, 8000.0)) -> list[dict]:
+    """The ``K`` links of draw ``seed``: per link ``{"plant": system keys, "lam", "lam_a", "c_s", "c_a"}``
+    (the prices log-uniform in ``costs``; the same random stream whatever ``costs`` is)."""
     rng = np.random.default_rng(seed)
     links = []
     for _ in range(K):
@@ -39,7 +41,7 @@ def random_links(K: int, seed: int) -> list[dict]:
         else:
             plant = {"A": [[a, 1.0], [0.0, 1.0]], "B": [[1.0], [2.0]], "C": [[1.0, 1.0]],
                      "Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]], "W": [[1.0, 0.0], [0.0, 1.0]], "U": [[1.0]]}
-        c_s, c_a = (float(math.exp(rng.uniform(math.log(500.0), math.log(8000.0)))) for _ in range(2))
+        c_s, c_a = (float(math.exp(rng.uniform(math.log(costs[0]), math.log(costs[1])))) for _ in range(2))
         links.append({"plant": plant, "lam": lam, "lam_a": lam_a, "c_s": c_s, "c_a": c_a})
     return links
 
@@ -53,11 +55,11 @@ def _flow(value) -> str:
     return repr(float(value))
 
 
-def random_network(K: int, seed: int) -> list[str]:
+def random_network(K: int, seed: int, costs: tuple[float, float] = (500.0, 8000.0)) -> list[str]:
     """The command-line overrides (``python -m dosrl`` or ``dosrl.config.build_model``) of draw
     ``seed`` with ``K`` links: ``game=network`` and its ``plants``, ``lam``, ``lam_a``, ``c_s``,
     ``c_a`` (add ``game.N``, ``game.max_tx``, ``game.max_jam`` as wanted)."""
-    links = random_links(K, seed)
+    links = random_links(K, seed, costs)
     out = ["game=network", "game.plants=" + _flow([link["plant"] for link in links])]
     for key in ("lam", "lam_a", "c_s", "c_a"):
         out.append(f"game.{key}=" + _flow([link[key] for link in links]))
@@ -68,12 +70,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--K", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--costs", type=float, nargs=2, default=(500.0, 8000.0), help="c_s and c_a's log-uniform range")
     args = ap.parse_args()
-    for k, link in enumerate(random_links(args.K, args.seed)):
+    for k, link in enumerate(random_links(args.K, args.seed, tuple(args.costs))):
         a, kind = link["plant"]["A"][0][0], "scalar" if len(link["plant"]["A"]) == 1 else "2-state"
         print(f"link {k}: {kind} plant, a = {a:.3f}, lam = {link['lam']:.3f}, "
               f"lam_a = {link['lam_a']:.3f}, c_s = {link['c_s']:.0f}, c_a = {link['c_a']:.0f}")
-    print(" ".join(f"'{o}'" for o in random_network(args.K, args.seed)))
+    print(" ".join(f"'{o}'" for o in random_network(args.K, args.seed, tuple(args.costs))))
 
 
 if __name__ == "__main__":

@@ -696,7 +696,7 @@ def price_decomposition(game: NetworkGame, steps: int = 30, rtol: float = 1e-3) 
     scale = 1.0 + float(links.costs.max()) + float(max(links.c_s.max(), links.c_a.max()))
 
     def solve_all(nu, mu):
-        # a warm start: 1e-7 of the costs (a large price leaves residuals near 1e-4 that stall)
+        # a warm start: 1e-7 of the costs (a large price once left residuals near 1e-4: docs/model.md)
         tol = 1e-7 * (scale + nu + mu)
         key = (nu, mu)
         if key not in cache:
@@ -735,6 +735,20 @@ def price_decomposition(game: NetworkGame, steps: int = 30, rtol: float = 1e-3) 
     gain = float(sizes @ np.array([s.value for s in sols]))
     return {"nu": nu, "mu": mu, "u": u, "gain": gain, "lagrangian": gain - nu * game.max_tx + mu * game.max_jam,
             "p_transmit": pt, "p_attack": pa, "groups": groups}
+
+
+def _warm_start(game: NetworkGame, h: ValueTables) -> dict:
+    """``h`` started from the price decomposition; where that fails (a per-link solve that does not
+    converge), from zero tables (the plain start), with a warning: a warm start is no reason to end
+    the run (docs/adp.md "Warm start"). Returns the prices, or ``{"failed": why}``."""
+    try:
+        prices = price_decomposition(game)
+    except (RuntimeError, ValueError) as exc:
+        warnings.warn(f"solver=adp: the price-decomposition warm start failed ({exc}); the value tables "
+                      "start from zero instead", RuntimeWarning, stacklevel=3)
+        return {"failed": str(exc)}
+    h.set_unary(prices["u"])
+    return prices
 
 
 # -- the solver -------------------------------------------------------------------------------
@@ -932,8 +946,7 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
     rng = np.random.default_rng(settings.seed)
     h = value_tables_for(game, settings)
     members_c, members_a = _subset_lists(game, settings.pairwise or h.ranked, h.ranked)
-    prices = price_decomposition(game)
-    h.set_unary(prices["u"])
+    prices = _warm_start(game, h)
     stage = _StageSolver(links, h, members_c, members_a)
 
     def solve_at(tau):
@@ -947,7 +960,7 @@ def solve_adp(game: NetworkGame, settings: ADPSettings | None = None) -> ADPResu
                              step_fn, t0)
     res = ADPResult(controller=ADPPolicy(stage, "controller"), attacker=ADPPolicy(stage, "attacker"), h=h,
                     value_estimate=gain, iterations=it, solve_s=0.0, history=history,
-                    prices={k: v for k, v in prices.items() if k in ("nu", "mu", "gain", "lagrangian")})
+                    prices={k: v for k, v in prices.items() if k in ("nu", "mu", "gain", "lagrangian", "failed")})
     if settings.exact_check:
         target = _exact_target(game)
         if target is not None:
@@ -1012,7 +1025,7 @@ def adp_best_response(game: NetworkGame, opponent, player: str, settings: ADPSet
         h = ValueTables(o.K, o.N, o.gid, o.pairwise, o.theta.copy(), ranked=o.ranked)
     else:
         h = value_tables_for(game, settings)
-        h.set_unary(price_decomposition(game)["u"])
+        _warm_start(game, h)
     members_c, members_a = _subset_lists(game, h.pairwise or h.ranked, h.ranked)
     own = (members_c, members_a)
     gen = torch.Generator().manual_seed(settings.seed + 1)
