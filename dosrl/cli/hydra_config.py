@@ -54,7 +54,7 @@ def concurrent_jobs() -> int:
     if n is None:
         return 1
     n = int(n)
-    return os.cpu_count() or 1 if n < 0 else max(n, 1)
+    return (os.cpu_count() or 1) if n < 0 else max(n, 1)
 
 
 def start_job(cfg: DictConfig) -> dict:

@@ -27,9 +27,7 @@ SEED_MAX = 2**63 - 1  # torch.Generator.manual_seed takes a 64-bit seed
 # the run directory's own files, which a checkpoint of that name would overwrite
 RUN_FILES = ("summary.json", "eval.json", "policy.npz", "dosrl.log", "dosrl.evaluate.log", "network.png",
              "levels.png", "tb")
-# post_eval: the eval.* keys it reads, and those it does not (they belong to dosrl-evaluate)
-EVAL_ENVS = ("scheduling", "closed_loop")
-EVAL_METHODS = ("auto", "importance", "fused", "kernel")
+# post_eval: the eval.* keys it does not read (they belong to dosrl-evaluate), with their defaults
 POST_EVAL_UNREAD = {"attacker": "policy", "out": None, "q_learning": None}
 
 
@@ -57,12 +55,10 @@ def check_device(value) -> str:
 def _threads(value):
     if value is None or value == "auto":
         return value
-    return checks.integer("threads", value, 1, MAX_THREADS) if not isinstance(value, str) or value.isdigit() \
-        else _bad_threads(value)
-
-
-def _bad_threads(value):
-    raise ConfigError(f"threads = {value!r} must be auto, null (torch's default) or an integer in [1, {MAX_THREADS}]")
+    if isinstance(value, str) and not value.isdigit():
+        raise ConfigError(f"threads = {value!r} must be auto, null (torch's default) or an integer in "
+                          f"[1, {MAX_THREADS}]")
+    return checks.integer("threads", value, 1, MAX_THREADS)
 
 
 def _checkpoint_name(value) -> str:
@@ -82,13 +78,12 @@ def _post_eval(value):
     if not isinstance(value, dict):
         raise ConfigError(f"post_eval = {value!r} must be null or a mapping of eval.* keys, e.g. "
                           "'post_eval={T: 1000000}'")
-    checks.choice("post_eval.env", value.get("env", "scheduling"), EVAL_ENVS)
-    checks.integer("post_eval.T", value.get("T", 1_000_000))
-    checks.integer("post_eval.batch", value.get("batch", 10_000))
+    from ..montecarlo.common import check_budget, check_method  # Monte Carlo's own checks (torch: only here)
+
+    check_budget(value.get("env", "scheduling"), value.get("T", 1_000_000), value.get("batch", 10_000),
+                 value.get("burn_in"), key="post_eval")
+    check_method(value.get("method") or "auto", value.get("tilt"), key="post_eval")
     checks.integer("post_eval.seed", value.get("seed", 0), 0, SEED_MAX)
-    checks.integer("post_eval.burn_in", value.get("burn_in"), 0, allow_none=True)
-    checks.choice("post_eval.method", value.get("method") or "auto", EVAL_METHODS)
-    checks.number("post_eval.tilt", value.get("tilt"), 0.0, 1.0, low_open=True, allow_none=True)
     for key, default in POST_EVAL_UNREAD.items():
         if key in value and value[key] != default:
             raise ConfigError(f"post_eval.{key} = {value[key]!r}: post_eval scores the run's own pair into its run "

@@ -451,7 +451,6 @@ class TrainingRun:
         next_t = time.perf_counter() + loop.eval_every_s
         while learner.env_steps < self.settings.steps:
             if self.signum is not None:
-                self.stopped = "signal"
                 break
             if not self.fits(0.0):
                 self.stopped = "time_limit"
@@ -536,9 +535,7 @@ class TrainingRun:
             **self.spec.report(learner, self.settings, train_s, self.start),
             "history": self.history,
         }
-        if self.signum is not None:
-            extra["signal"] = signal.Signals(self.signum).name
-            extra["_last_point"] = self.last_point  # the latest evaluation, wall-time points included
+        extra["_last_point"] = self.last_point  # the latest evaluation (wall-time points too): a signal's summary
         extra["_game"] = game
         self.log.info("stopped by %s after %.3g s (%d env steps)", self.stopped, extra["run_s"], learner.env_steps)
         if final is not None:  # the summary's exact judgement is this one (the pair has not moved since)

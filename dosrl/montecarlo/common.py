@@ -16,7 +16,7 @@ import torch
 from .. import checks
 
 __all__ = ["DEFAULT_BURN_IN", "NETWORK_KEYS", "PLANT_KEYS", "SINGLE_THREAD_BATCH", "Budget", "MCResult", "batch_mean",
-           "build_result", "step_threads"]
+           "build_result", "step_threads", "METHODS", "check_budget", "check_method"]
 
 DEFAULT_BURN_IN = {"scheduling": 0, "closed_loop": 200}
 
@@ -37,6 +37,23 @@ def step_threads(batch: int):
         yield
     finally:
         torch.set_num_threads(before)
+
+
+# eval.method: every game runs these (docs/evaluation.md)
+METHODS = ("auto", "importance", "fused", "kernel")
+
+
+def check_budget(env: str, T, batch, burn_in, key: str = "eval") -> tuple[int, int, int | None]:
+    """``(T, batch, burn_in)`` of the ``eval`` settings (``post_eval``'s with ``key``), checked."""
+    checks.choice(f"{key}.env", env, sorted(DEFAULT_BURN_IN))
+    T, batch = checks.integer(f"{key}.T", T), checks.integer(f"{key}.batch", batch)
+    return T, batch, checks.integer(f"{key}.burn_in", burn_in, 0, allow_none=True)
+
+
+def check_method(method: str, tilt, key: str = "eval") -> float | None:
+    """``eval.method`` (one of :data:`METHODS`) checked; returns ``eval.tilt``, in (0, 1] or None."""
+    checks.choice(f"{key}.method", method, list(METHODS))
+    return checks.number(f"{key}.tilt", tilt, 0.0, 1.0, low_open=True, allow_none=True)
 
 
 @dataclass
@@ -121,9 +138,7 @@ class Budget:
     @classmethod
     def check(cls, env: str, T, batch, burn_in, seed, device) -> Budget:
         """Validate the ``eval`` settings and seed the generator."""
-        checks.choice("eval.env", env, sorted(DEFAULT_BURN_IN))
-        T, batch = checks.integer("eval.T", T), checks.integer("eval.batch", batch)
-        burn_in = checks.integer("eval.burn_in", burn_in, 0, allow_none=True)
+        T, batch, burn_in = check_budget(env, T, batch, burn_in)
         batch = min(batch, T)
         dev = torch.device(device)
         return cls(env=env, T=T, batch=batch, steps=math.ceil(T / batch),

@@ -12,13 +12,12 @@ import warnings
 import numpy as np
 import torch
 
-from .. import checks
 from ..envs import NetworkKernel, NetworkLoopKernel
 from ..errors import ConfigError
 from ..evaluate import rare_state_share
 from ..network import NetworkGame
 from ..policies import cdf_table, inverse_cdf
-from .common import Budget, MCResult, batch_mean, build_result
+from .common import METHODS, Budget, MCResult, batch_mean, build_result, check_method
 from .network_fused import network_fused
 from .network_importance import (
     choose_network_tilt,
@@ -36,7 +35,7 @@ __all__ = ["AUTO_EXACT_STATES", "NETWORK_METHODS", "choose_network_method", "net
 AUTO_EXACT_STATES = 5_000
 
 
-NETWORK_METHODS = ("auto", "importance", "fused", "kernel")
+NETWORK_METHODS = METHODS  # the same four for every game
 
 
 def network_monte_carlo(game: NetworkGame, controller: np.ndarray, attacker: np.ndarray, *, env: str = "scheduling",
@@ -57,8 +56,7 @@ def network_monte_carlo(game: NetworkGame, controller: np.ndarray, attacker: np.
     fills ``rare_state_share``, ``reliable`` and, on the closed loop,
     ``predicted_cost_untruncated`` (:func:`.network_importance.network_untruncated_value`)."""
     run = Budget.check(env, T, batch, burn_in, seed, device)
-    checks.choice("eval.method", method, list(NETWORK_METHODS))
-    tilt = checks.number("eval.tilt", tilt, 0.0, 1.0, low_open=True, allow_none=True)
+    tilt = check_method(method, tilt)
     if env == "scheduling":  # the exact stationary start leaves nothing to settle
         run = dataclasses.replace(run, burn_in=0)
     x, y = np.asarray(controller, dtype=np.float64), np.asarray(attacker, dtype=np.float64)

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import checks
 from ..errors import ConfigError
 from ..evaluate import (
     PairEvaluation,
@@ -26,14 +25,13 @@ from ..evaluate import (
     untruncated_value,
 )
 from ..game import SchedulingGame
-from .common import Budget, MCResult, batch_mean, build_result, step_threads
+from .common import METHODS, Budget, MCResult, batch_mean, build_result, check_method, step_threads
 from .fused import fused
 from .importance import choose_tilt, closed_loop_tilt, importance, importance_variance, tilt_bounds
 from .kernel import kernel, start_states
 
 __all__ = ["METHODS", "plant_monte_carlo"]
 
-METHODS = ("auto", "importance", "fused", "kernel")
 
 
 @dataclass(frozen=True)
@@ -80,8 +78,7 @@ def plant_monte_carlo(game: SchedulingGame, controller: np.ndarray, attacker: np
     """Average cost of ``(controller, attacker)`` over ``T`` steps on ``env`` (scheduling |
     closed_loop), ``method`` as in :func:`dosrl.montecarlo.monte_carlo`."""
     run = Budget.check(env, T, batch, burn_in, seed, device)
-    checks.choice("eval.method", method, list(METHODS))
-    tilt = checks.number("eval.tilt", tilt, 0.0, 1.0, low_open=True, allow_none=True)
+    tilt = check_method(method, tilt)
     if np.asarray(controller).ndim != 2:
         raise ConfigError("Monte Carlo evaluation takes stationary [N, k] policies; a time-varying (finite-horizon) "
                           "policy is evaluated exactly by python -m dosrl")
